@@ -1,0 +1,1 @@
+"""FMU runtime C sources and templates (package data: bondgraph.fmu)."""

@@ -1,0 +1,1 @@
+"""Bundled .bg component library (shipped as package data: bondgraph.library)."""

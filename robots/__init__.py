@@ -1,0 +1,1 @@
+"""Bundled runnable robot models (package data: bondgraph.robots)."""
