@@ -1,0 +1,193 @@
+"""The NumPy backend: the equation program printed as plain Python.
+
+Takes an :class:`~bondgraph.equations.EquationSystem`; returns a
+:class:`PythonModel` with ``derivatives``, ``outputs`` and ``variables``
+functions of ``(t, x, u, p)``.  No compiler is needed; algebraic loops and
+mass-matrix systems are solved with :func:`numpy.linalg.solve`.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable
+
+import numpy as np
+import sympy as sp
+from sympy.printing.pycode import PythonCodePrinter
+
+from ..equations import Assign, Block, EquationSystem
+from ..errors import SimulationError
+from .layout import Layout
+
+__all__ = ["PythonModel", "generate_python"]
+
+
+class _Printer(PythonCodePrinter):
+    def __init__(self, names: dict):
+        super().__init__({"fully_qualified_modules": False, "standard": "python3"})
+        self.names = names
+
+    def _print_Symbol(self, expr):  # noqa: N802 (sympy API)
+        try:
+            return self.names[expr]
+        except KeyError:
+            raise SimulationError(f"internal error: no value for '{expr}' in generated code") from None
+
+    def _print_Pow(self, expr, rational=False):  # x**2 -> x*x is faster
+        b, e = expr.as_base_exp()
+        if e == 2:
+            s = self.parenthesize(b, 60)
+            return f"{s}*{s}"
+        if e == -1:
+            return f"1.0/{self.parenthesize(b, 60)}"
+        return super()._print_Pow(expr, rational)
+
+
+class _Namer:
+    def __init__(self, layout: Layout):
+        self.names: dict = {}
+        src = layout.sources()
+        for s, (arr, k) in src.items():
+            self.names[s] = "t" if k is None else f"{arr}_{k}"
+        self.count = 0
+        self.printer = _Printer(self.names)
+
+    def new(self, sym: sp.Symbol) -> str:
+        if sym not in self.names:
+            self.names[sym] = f"v{self.count}"
+            self.count += 1
+        return self.names[sym]
+
+    def expr(self, e: sp.Expr) -> str:
+        return self.printer.doprint(e)
+
+
+def _emit_program(program: list, nm: _Namer, lines: list[str], indent: str = "    ") -> None:
+    for st in program:
+        if isinstance(st, Assign):
+            lhs = nm.new(st.symbol)
+            lines.append(f"{indent}{lhs} = {nm.expr(st.expr)}")
+        else:
+            _emit_block(st, nm, lines, indent)
+
+
+def _emit_block(b: Block, nm: _Namer, lines: list[str], indent: str) -> None:
+    n = b.size
+    tnames = [nm.new(tv) for tv in b.tears]
+    for tn in tnames:
+        lines.append(f"{indent}{tn} = 0.0")
+    body = []
+    for a in b.inner:
+        body.append(f"{nm.new(a.symbol)} = {nm.expr(a.expr)}")
+    jac = [f"{nm.new(a.symbol)} = {nm.expr(a.expr)}" for a in b.jacobian]
+    res = [nm.expr(r) for r in b.residuals]
+    ent = [[(k, nm.expr(c)) for k, c in row.items()] for row in b.jac_entries]
+    iters = 1 if b.linear else 60
+    lines.append(f"{indent}for _it in range({iters}):")
+    ii = indent + "    "
+    for s in body + jac:
+        lines.append(ii + s)
+    lines.append(f"{ii}_r = np.array([{', '.join(res)}])")
+    lines.append(f"{ii}_J = np.zeros(({n}, {n}))")
+    for i, row in enumerate(ent):
+        for k, c in row:
+            lines.append(f"{ii}_J[{i}, {k}] = {c}")
+    lines.append(f"{ii}try:")
+    lines.append(f"{ii}    _d = np.linalg.solve(_J, _r)")
+    lines.append(f"{ii}except np.linalg.LinAlgError:")
+    lines.append(f"{ii}    raise _Singular({b.origins[:4]!r})")
+    for k, tn in enumerate(tnames):
+        lines.append(f"{ii}{tn} = {tn} - _d[{k}]")
+    if not b.linear:
+        lines.append(f"{ii}if np.max(np.abs(_d)) <= 1e-12 * (1.0 + max(abs(_z) for _z in ({', '.join(tnames)},))):")
+        lines.append(f"{ii}    break")
+        lines.append(f"{indent}else:")
+        lines.append(f"{indent}    raise _NoConvergence({b.origins[:4]!r})")
+    for s in body:
+        lines.append(indent + s)
+
+
+def _prologue(layout: Layout, nm: _Namer) -> list[str]:
+    lines = []
+    for k in range(len(layout.states)):
+        lines.append(f"    x_{k} = x[{k}]")
+    for k in range(len(layout.inputs)):
+        lines.append(f"    u_{k} = u[{k}]")
+    for k in range(len(layout.params)):
+        lines.append(f"    p_{k} = p[{k}]")
+    return lines
+
+
+class _Singular(Exception):
+    pass
+
+
+class _NoConvergence(Exception):
+    pass
+
+
+@dataclass
+class PythonModel:
+    """Compiled (to Python) model functions.
+
+    ``derivatives(t, x, u, p) -> dx``; ``outputs(t, x, u, p) -> y``;
+    ``variables(t, x, u, p) -> dict`` of every program variable by name.
+    """
+
+    system: EquationSystem
+    layout: Layout
+    _der: Callable
+    _out: Callable
+    _var: Callable
+    source: str
+    backend: str = "numpy"
+
+    def derivatives(self, t, x, u, p):
+        try:
+            return self._der(t, x, u, p)
+        except _Singular as e:
+            raise SimulationError(f"singular mass matrix or algebraic loop at t={t:g} (near {e.args[0]})") from None
+        except _NoConvergence as e:
+            raise SimulationError(f"nonlinear algebraic loop did not converge at t={t:g} (near {e.args[0]})") from None
+        except (ZeroDivisionError, OverflowError, ValueError) as e:
+            raise SimulationError(f"numerical failure at t={t:g}: {e}") from None
+
+    def outputs(self, t, x, u, p):
+        return self._out(t, x, u, p)
+
+    def variables(self, t, x, u, p) -> dict:
+        return self._var(t, x, u, p)
+
+
+def generate_python(system: EquationSystem) -> PythonModel:
+    """Print the program as Python and ``exec`` it."""
+    layout = Layout.of(system)
+    chunks = []
+
+    nm = _Namer(layout)
+    lines = ["def derivatives(t, x, u, p):"] + _prologue(layout, nm)
+    _emit_program(system.derivative_program(), nm, lines)
+    lines.append(f"    return np.array([{', '.join(nm.names[d] for d in layout.derivatives)}], dtype=float)")
+    chunks.append("\n".join(lines))
+
+    nm = _Namer(layout)
+    lines = ["def outputs(t, x, u, p):"] + _prologue(layout, nm)
+    _emit_program(system.output_program(), nm, lines)
+    lines.append(f"    return np.array([{', '.join(nm.names[o] for o in layout.outputs)}], dtype=float)")
+    chunks.append("\n".join(lines))
+
+    nm = _Namer(layout)
+    lines = ["def variables(t, x, u, p):"] + _prologue(layout, nm)
+    _emit_program(system.program, nm, lines)
+    items = [f"{str(s)!r}: {nm.names[s]}" for s in system.variables() if s in nm.names]
+    lines.append("    return {" + ", ".join(items) + "}")
+    chunks.append("\n".join(lines))
+
+    src = "\n\n".join(chunks) + "\n"
+    ns: dict = {"np": np, "math": math, "_Singular": _Singular, "_NoConvergence": _NoConvergence}
+    for name in ("sin", "cos", "tan", "exp", "log", "sqrt", "atan2", "asin", "acos", "atan",
+                 "sinh", "cosh", "tanh", "floor", "ceil", "copysign", "pi", "e", "fabs"):
+        ns[name] = getattr(math, name)
+    ns["Abs"] = abs
+    exec(compile(src, f"<bondgraph:{system.name}>", "exec"), ns)
+    return PythonModel(system, layout, ns["derivatives"], ns["outputs"], ns["variables"], src)

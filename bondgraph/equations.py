@@ -1,0 +1,693 @@
+"""From a causal bond graph to a causally sorted equation program.
+
+Stage: takes a :class:`~bondgraph.causality.CausalGraph` and returns an
+:class:`EquationSystem`.
+
+Every bond variable, state derivative and signal is computed by exactly one
+equation, chosen by the causality: either an assignment ``v = expr`` or, where
+an element cannot be written explicitly (a reversed matrix transformer, a
+nonlinear resistor without an inverse law, a Karnopp generalised velocity), a
+residual ``expr = 0`` matched to ``v``.
+
+Derivative causality is exact.  A storage element in derivative causality gets
+the time derivative of its input (``e = I * df/dt``), obtained by forward
+differentiation of the equations it depends on.  The derivatives of the
+states, ``der(x)``, then appear on both sides: they form an algebraic loop
+that is *linear* in ``der(x)``.  The same machinery solves resistive algebraic
+loops: the equation graph is split into strongly connected components; each
+component is torn (its tear variables are guessed, the rest computed
+explicitly) and its residuals are solved by Newton's method with a Jacobian
+obtained by forward propagation.  For a loop that is affine in its tear
+variables (every linear loop and every mass-matrix system ``M(x) der(x) = f``)
+one Newton step from zero is the exact solution.
+
+The program grows linearly with the model: equations are never expanded into
+one expression, only small local derivatives are taken.
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from typing import Any, Iterable
+
+import networkx as nx
+import sympy as sp
+
+from .causality import CausalGraph, assign_causality
+from .errors import EquationError
+from .model import Bond, Element, Model, t as TIME
+
+__all__ = [
+    "Equation",
+    "Assign",
+    "Block",
+    "State",
+    "EquationSystem",
+    "derive_equations",
+    "compile_model",
+    "der",
+    "dot",
+]
+
+
+def der(sym: sp.Symbol) -> sp.Symbol:
+    """The symbol for the time derivative of the state ``sym``."""
+    return sp.Symbol(f"der({sym.name})", real=True)
+
+
+def dot(sym: sp.Symbol) -> sp.Symbol:
+    """The symbol for the time derivative of a non-state variable."""
+    return sp.Symbol(f"dot({sym.name})", real=True)
+
+
+@dataclass(eq=False)
+class Equation:
+    """``owner = expr`` (kind 'assign') or ``expr = 0`` matched to ``owner`` ('residual')."""
+
+    owner: sp.Symbol
+    expr: sp.Expr
+    kind: str = "assign"
+    origin: str = ""  # element path that produced it
+
+
+@dataclass(eq=False)
+class Assign:
+    """One step of the program: ``symbol = expr``."""
+
+    symbol: sp.Symbol
+    expr: sp.Expr
+    origin: str = ""
+
+
+@dataclass(eq=False)
+class Block:
+    """A strongly connected set of equations solved together.
+
+    ``tears`` are guessed; ``inner`` computes the other block variables from
+    them; ``residuals`` must vanish; ``jacobian`` holds assignments of
+    d(var)/d(tear_k) and ``jac_entries[i][k]`` the expression of
+    d(residual_i)/d(tear_k).  ``linear`` means the residuals are affine in the
+    tears (one Newton step from zero is exact).
+    """
+
+    tears: list
+    inner: list  # list[Assign]
+    residuals: list  # list[sp.Expr]
+    jacobian: list  # list[Assign]
+    jac_entries: list  # list[dict[int, sp.Expr]]
+    linear: bool
+    origins: list = field(default_factory=list)
+
+    @property
+    def size(self) -> int:
+        return len(self.tears)
+
+
+@dataclass(eq=False)
+class State:
+    name: str
+    symbol: sp.Symbol
+    derivative: sp.Symbol
+    initial: float | sp.Expr = 0.0
+    kind: str = ""  # 'C.q', 'I.p', 'integrator', 'velocity', 'effort'
+    element: str = ""
+    unit: str | None = None
+
+
+@dataclass(eq=False)
+class EquationSystem:
+    """The equations of a model, causally sorted.
+
+    Attributes
+    ----------
+    name : str
+    states : list[State]
+    inputs : list[(name, symbol, default, unit)]
+    parameters : list[(name, symbol, value, unit)]
+    outputs : list[(name, sp.Expr, unit)]   (scalarised: vector outputs get name[k])
+    program : list[Assign | Block]
+        Sorted steps computing every variable (bond efforts and flows,
+        ``der(x)`` for every state, and the outputs ``out:NAME``).
+    equations : list[Equation]
+        The unsorted equations, one per variable.
+    causal_graph : CausalGraph
+    """
+
+    name: str
+    states: list
+    inputs: list
+    parameters: list
+    outputs: list
+    program: list
+    equations: list
+    causal_graph: CausalGraph
+    model: Model
+    notes: list = field(default_factory=list)
+
+    # -------------------------------------------------------------- queries
+    @property
+    def state_names(self) -> list[str]:
+        return [s.name for s in self.states]
+
+    @property
+    def output_names(self) -> list[str]:
+        return [o[0] for o in self.outputs]
+
+    @property
+    def input_names(self) -> list[str]:
+        return [i[0] for i in self.inputs]
+
+    @property
+    def parameter_names(self) -> list[str]:
+        return [p[0] for p in self.parameters]
+
+    @property
+    def blocks(self) -> list[Block]:
+        return [s for s in self.program if isinstance(s, Block)]
+
+    @property
+    def is_explicit(self) -> bool:
+        """True when no algebraic loop involves a state derivative."""
+        ders = {s.derivative for s in self.states}
+        return not any(set(b.tears) & ders or any(a.symbol in ders for a in b.inner) for b in self.blocks)
+
+    @property
+    def has_mass_matrix(self) -> bool:
+        return not self.is_explicit
+
+    def variables(self) -> list[sp.Symbol]:
+        out = []
+        for st in self.program:
+            if isinstance(st, Assign):
+                out.append(st.symbol)
+            else:
+                out.extend(st.tears)
+                out.extend(a.symbol for a in st.inner)
+        return out
+
+    def pruned(self, targets: Iterable[sp.Symbol]) -> list:
+        """The steps of the program needed to compute ``targets``."""
+        need = set(targets)
+        keep = []
+        for st in reversed(self.program):
+            if isinstance(st, Assign):
+                if st.symbol in need:
+                    keep.append(st)
+                    need |= st.expr.free_symbols
+            else:
+                defined = set(st.tears) | {a.symbol for a in st.inner}
+                if defined & need:
+                    keep.append(st)
+                    for a in st.inner + st.jacobian:
+                        need |= a.expr.free_symbols
+                    for r in st.residuals:
+                        need |= r.free_symbols
+                    for row in st.jac_entries:
+                        for e in row.values():
+                            need |= e.free_symbols
+        keep.reverse()
+        return keep
+
+    def derivative_program(self) -> list:
+        return self.pruned([s.derivative for s in self.states])
+
+    def output_program(self) -> list:
+        return self.pruned([sp.Symbol(f"out:{n}", real=True) for n in self.output_names])
+
+    def parameter_values(self, overrides: dict | None = None) -> dict[str, float]:
+        vals = {n: float(v) for n, _, v, _ in self.parameters}
+        for k, v in (overrides or {}).items():
+            if k not in vals:
+                raise EquationError(f"unknown parameter '{k}' (known: {', '.join(sorted(vals)) or 'none'})")
+            vals[k] = float(v)
+        return vals
+
+    def initial_state(self, params: dict | None = None, overrides: dict | None = None):
+        """Initial state vector (numpy) at the given parameter values."""
+        import numpy as np
+
+        pv = self.parameter_values(params)
+        subs = {sym: pv[n] for n, sym, _, _ in self.parameters}
+        x0 = []
+        for s in self.states:
+            v = s.initial
+            if isinstance(v, sp.Basic):
+                v = float(v.subs(subs))
+            x0.append(float(v))
+        x0 = np.array(x0, dtype=float)
+        for k, v in (overrides or {}).items():
+            if k not in self.state_names:
+                raise EquationError(f"unknown state '{k}' (states: {', '.join(self.state_names)})")
+            x0[self.state_names.index(k)] = float(v)
+        return x0
+
+    # ------------------------------------------------------------ reporting
+    def to_text(self) -> str:
+        from .report import equations_text
+
+        return equations_text(self)
+
+    def linearize(self, x0=None, u0=None, t0: float = 0.0, params: dict | None = None, backend: str = "numpy"):
+        """A, B, C, D at an operating point (central differences on the compiled model)."""
+        from .simulate import linearize
+
+        return linearize(self, x0=x0, u0=u0, t0=t0, params=params, backend=backend)
+
+    def mass_matrix(self, x, u=None, t: float = 0.0, params: dict | None = None):
+        """(M, f) of the implicit form ``M(x) der(x) = f(x, u, t)`` at a point.
+
+        For an explicit model M is the identity.  Rows and columns follow
+        ``states``.
+        """
+        from .simulate import mass_matrix
+
+        return mass_matrix(self, x, u, t, params)
+
+
+# ====================================================================== build
+class _Builder:
+    def __init__(self, cg: CausalGraph):
+        self.cg = cg
+        self.model = cg.model
+        self.eqs: list[Equation] = []
+        self.states: list[State] = []
+        self.owner: dict[sp.Symbol, Equation] = {}
+        self.need_dot: list[tuple[sp.Symbol, str]] = []
+
+    def add(self, owner: sp.Symbol, expr: Any, kind: str = "assign", origin: str = "") -> None:
+        expr = sp.sympify(expr)
+        if owner in self.owner:
+            raise EquationError(f"internal error: '{owner}' is computed twice "
+                                f"({self.owner[owner].origin} and {origin})")
+        eq = Equation(owner, expr, kind, origin)
+        self.owner[owner] = eq
+        self.eqs.append(eq)
+
+    def add_vec(self, owners: sp.Matrix, exprs: sp.Matrix, origin: str) -> None:
+        exprs = sp.Matrix(exprs)
+        if exprs.shape != owners.shape:
+            if exprs.shape == (1, 1):
+                exprs = sp.Matrix([exprs[0, 0]] * len(owners))
+            else:
+                raise EquationError(f"{origin}: value has shape {exprs.shape}, expected {owners.shape}")
+        for o, e in zip(owners, exprs):
+            self.add(o, e, "assign", origin)
+
+    def add_res(self, owners: sp.Matrix, residuals: sp.Matrix, origin: str) -> None:
+        for o, r in zip(owners, residuals):
+            self.add(o, r, "residual", origin)
+
+    def state_vec(self, el: Element, var: str | None) -> sp.Matrix:
+        base = el.name if var is None else f"{el.name}.{var}"
+        if el.dim == 1:
+            syms = [sp.Symbol(base, real=True)]
+        else:
+            syms = [sp.Symbol(f"{base}[{k}]", real=True) for k in range(el.dim)]
+        names = [s.name for s in syms]
+        init = el.initial
+        if init is None:
+            inits = [0.0] * el.dim
+        else:
+            m = sp.Matrix(init) if isinstance(init, (list, tuple, sp.MatrixBase)) else sp.Matrix([init] * el.dim)
+            inits = list(m)
+        for s, n, i in zip(syms, names, inits):
+            self.states.append(State(n, s, der(s), i, f"{el.kind}.{var}", el.name))
+        return sp.Matrix(syms)
+
+    def dots(self, v: sp.Matrix, origin: str) -> sp.Matrix:
+        out = []
+        for s in v:
+            self.need_dot.append((s, origin))
+            out.append(dot(s))
+        return sp.Matrix(out)
+
+    # ----------------------------------------------------------- elements
+    def element(self, el: Element) -> None:
+        cg = self.cg
+        k = el.kind
+        if k in ("0", "1"):
+            return self.junction(el)
+        if k in ("TF", "GY"):
+            return self.two_port(el)
+        b = el.bonds[0]
+        e, f = b.effort, b.flow
+        sig = 1 if b.points_into(el) else -1
+        sets_e = cg.sets_effort(b, el)
+        name = el.name
+        if k == "Se":
+            self.add_vec(e, el.value, name)
+        elif k == "Sf":
+            self.add_vec(f, el.value, name)
+        elif k == "C":
+            if sets_e:  # integral
+                q = self.state_vec(el, "q")
+                self.add_vec(der_vec(q), sig * f, name)
+                if el.law is not None and el.value is None:
+                    self.add_vec(e, _mat(el.law(_unvec(q))), name)
+                else:
+                    self.add_linear_solve(e, el.value, q, name)
+            else:  # derivative: f = sig * C de/dt
+                self.add_vec(f, sig * el.value * self.dots(e, name), name)
+        elif k == "I":
+            if not sets_e:  # integral
+                p = self.state_vec(el, "p")
+                self.add_vec(der_vec(p), sig * e, name)
+                if el.law is not None and el.value is None:
+                    self.add_vec(f, sig * _mat(el.law(_unvec(p))), name)
+                else:
+                    self.add_linear_solve(f, el.value, sig * p, name)
+            else:  # derivative: e = I df/dt
+                self.add_vec(e, el.value * self.dots(f, name), name)
+        elif k == "R":
+            if sets_e:  # resistance causality: e = R (sig f)
+                if el.law is not None:
+                    self.add_vec(e, _mat(el.law(_unvec(sig * f))), name)
+                else:
+                    self.add_vec(e, el.value * (sig * f), name)
+            else:  # conductance: f = sig R^-1 e
+                if el.inverse_law is not None:
+                    self.add_vec(f, sig * _mat(el.inverse_law(_unvec(e))), name)
+                elif el.value is not None:
+                    self.add_linear_solve(f, el.value, sig * e, name, scale=sig)
+                else:
+                    self.add_res(f, _mat(el.law(_unvec(sig * f))) - e, name)
+
+    def add_linear_solve(self, out: sp.Matrix, A: sp.Matrix, rhs: sp.Matrix, origin: str, scale: int = 1) -> None:
+        """out = A^-1 rhs (times scale)."""
+        if A.shape == (1, 1):
+            self.add_vec(out, scale * rhs / A[0, 0], origin)
+        elif A.is_diagonal():
+            self.add_vec(out, sp.Matrix([scale * r / A[i, i] for i, r in enumerate(rhs)]), origin)
+        else:
+            # A (scale*out) - rhs = 0, solved as a small linear block at run time
+            self.add_res(out, A * (scale * out) - rhs, origin)
+
+    def two_port(self, el: Element) -> None:
+        cg = self.cg
+        b1, b2 = el.ports[0].bond, el.ports[1].bond
+        s1 = 1 if b1.points_into(el) else -1
+        s2 = 1 if not b2.points_into(el) else -1
+        M = el.value
+        e1, f1, e2, f2 = b1.effort, b1.flow, b2.effort, b2.flow
+        name = el.name
+        at1 = cg.sets_effort(b1, el)
+        at2 = cg.sets_effort(b2, el)
+        orth = el.options.get("orthogonal", False)
+        if el.kind == "TF":
+            if at1:  # flow in at port 1, effort in at port 2
+                self.add_vec(f2, s2 * (M * (s1 * f1)), name)
+                self.add_vec(e1, M.T * e2, name)
+            else:  # e2 = M^-T e1 ; f1 = s1 M^-1 (s2 f2)
+                if M.shape == (1, 1):
+                    self.add_vec(e2, e1 / M[0, 0], name)
+                    self.add_vec(f1, s1 * (s2 * f2) / M[0, 0], name)
+                elif orth:
+                    self.add_vec(e2, M * e1, name)
+                    self.add_vec(f1, s1 * (M.T * (s2 * f2)), name)
+                else:
+                    self.add_res(e2, M.T * e2 - e1, name)
+                    self.add_res(f1, M * (s1 * f1) - s2 * f2, name)
+        else:
+            if at1 and at2:  # flow causality
+                self.add_vec(e2, M * (s1 * f1), name)
+                self.add_vec(e1, M.T * (s2 * f2), name)
+            else:  # effort causality: f1 = s1 G^-1 e2 ; f2 = s2 G^-T e1
+                if M.shape == (1, 1):
+                    self.add_vec(f1, s1 * e2 / M[0, 0], name)
+                    self.add_vec(f2, s2 * e1 / M[0, 0], name)
+                else:
+                    self.add_res(f1, M * (s1 * f1) - e2, name)
+                    self.add_res(f2, M.T * (s2 * f2) - e1, name)
+
+    def junction(self, el: Element) -> None:
+        cg = self.cg
+        bonds = el.bonds
+        zero = el.kind == "0"
+        strong = None
+        for b in bonds:
+            s = cg.effort_setter[b]
+            if zero and s is not el or (not zero and s is el):
+                strong = b
+                break
+        if strong is None:
+            raise EquationError(f"internal error: junction '{el.name}' has no strong bond")
+        sign = {b: (1 if b.points_into(el) else -1) for b in bonds}
+        common = "effort" if zero else "flow"
+        summed = "flow" if zero else "effort"
+        for b in bonds:
+            if b is not strong:
+                self.add_vec(getattr(b, common), getattr(strong, common), el.name)
+        total = sp.zeros(el.dim, 1)
+        for b in bonds:
+            if b is not strong:
+                total += sign[b] * getattr(b, summed)
+        self.add_vec(getattr(strong, summed), -sign[strong] * total, el.name)
+
+    def virtual(self) -> None:
+        for v in self.cg.virtual:
+            b = v.bond
+            el = v.element
+            if v.kind == "Sf":
+                x = self.state_vec(el, None)
+                self.add_vec(b.flow, x, el.name)
+                self.add_res(der_vec(x), b.effort, el.name)
+            else:
+                x = self.state_vec(el, None)
+                self.add_vec(b.effort, x, el.name)
+                self.add_res(der_vec(x), b.flow, el.name)
+            for s in self.states[-el.dim:]:
+                s.kind = "velocity" if v.kind == "Sf" else "effort"
+
+    # ------------------------------------------------------- time derivative
+    def time_derivatives(self) -> None:
+        """Add dot(v) equations for every v whose derivative was requested."""
+        if not self.need_dot:
+            return
+        state_der = {s.symbol: s.derivative for s in self.states}
+        params = {p.symbol for p in self.model.parameters.values()}
+        inputs = {i.symbol: i.name for i in self.model.inputs.values()}
+        ders = set(state_der.values())
+        done: set = set()
+        stack = [s for s, _ in self.need_dot]
+        origin_of = {s: o for s, o in self.need_dot}
+        while stack:
+            v = stack.pop()
+            if v in done:
+                continue
+            done.add(v)
+            eq = self.owner.get(v)
+            if eq is None:
+                raise EquationError(f"internal error: no equation for '{v}'")
+            if v in ders or eq.owner.name.startswith("der("):
+                raise EquationError(
+                    f"derivative causality at '{origin_of.get(v, eq.origin)}' needs a second derivative "
+                    f"of a state (higher-index model); add compliance or damping to decouple it")
+            expr = eq.expr
+            total = sp.diff(expr, TIME) if expr.has(TIME) else sp.Integer(0)
+            for a in expr.free_symbols:
+                if a is TIME or a in params:
+                    continue
+                d = sp.diff(expr, a)
+                if d == 0:
+                    continue
+                if a in state_der:
+                    da = state_der[a]
+                elif a in inputs:
+                    raise EquationError(
+                        f"derivative causality at '{origin_of.get(v, eq.origin)}' needs the time derivative "
+                        f"of input '{inputs[a]}'; give that source as an expression of t instead")
+                elif a in self.owner:
+                    da = dot(a)
+                    if a not in done:
+                        origin_of.setdefault(a, origin_of.get(v, eq.origin))
+                        stack.append(a)
+                else:
+                    raise EquationError(f"'{a}' in the equation of '{v}' is not defined")
+                total = total + d * da
+            if eq.kind == "assign":
+                self.add(dot(v), total, "assign", eq.origin)
+            else:
+                # d/dt(residual) = 0, matched to dot(owner)
+                self.add(dot(v), total, "residual", eq.origin)
+
+    # -------------------------------------------------------------- build
+    def build(self) -> EquationSystem:
+        m = self.model
+        for el in m.elements.values():
+            self.element(el)
+        self.virtual()
+        for it in m.integrators.values():
+            syms = sp.Matrix([it.symbol]) if not isinstance(it.symbol, sp.MatrixBase) else it.symbol
+            exprs = it.expr if isinstance(it.expr, sp.MatrixBase) else sp.Matrix([it.expr])
+            inits = it.initial if isinstance(it.initial, (list, tuple, sp.MatrixBase)) else [it.initial] * len(syms)
+            for s, ex, i0 in zip(syms, exprs, inits):
+                self.states.append(State(s.name, s, der(s), i0, "integrator", it.name, it.unit))
+                self.add(der(s), ex, "assign", it.name)
+        self.time_derivatives()
+        outputs = []
+        for o in m.outputs.values():
+            if o.expr.shape == (1, 1):
+                items = [(o.name, o.expr[0, 0])]
+            else:
+                items = [(f"{o.name}[{k}]", v) for k, v in enumerate(o.expr)]
+            for n, ex in items:
+                self.add(sp.Symbol(f"out:{n}", real=True), ex, "assign", f"output {o.name}")
+                outputs.append((n, ex, o.unit))
+        program = sort_equations(self.eqs, self.known_symbols())
+        sysm = EquationSystem(
+            name=m.name,
+            states=self.states,
+            inputs=[(i.name, i.symbol, i.default, i.unit) for i in m.inputs.values()],
+            parameters=[(p.name, p.symbol, p.value, p.unit) for p in m.parameters.values()],
+            outputs=outputs,
+            program=program,
+            equations=self.eqs,
+            causal_graph=self.cg,
+            model=m,
+        )
+        check_structure(sysm)
+        return sysm
+
+    def known_symbols(self) -> set:
+        known = {TIME}
+        known |= {p.symbol for p in self.model.parameters.values()}
+        known |= {i.symbol for i in self.model.inputs.values()}
+        known |= {s.symbol for s in self.states}
+        return known
+
+
+def der_vec(x: sp.Matrix) -> sp.Matrix:
+    return sp.Matrix([der(s) for s in x])
+
+
+def _mat(v: Any) -> sp.Matrix:
+    if isinstance(v, sp.MatrixBase):
+        return sp.Matrix(v)
+    if isinstance(v, (list, tuple)):
+        return sp.Matrix(v)
+    return sp.Matrix([sp.sympify(v)])
+
+
+def _unvec(v: sp.Matrix) -> Any:
+    return v[0, 0] if v.shape == (1, 1) else v
+
+
+# ================================================================ sorting
+def sort_equations(eqs: list[Equation], known: set) -> list:
+    """Sort equations causally; strongly connected parts become torn :class:`Block` s."""
+    owners = {eq.owner: eq for eq in eqs}
+    g = nx.DiGraph()
+    g.add_nodes_from(owners)
+    for eq in eqs:
+        for a in eq.expr.free_symbols:
+            if a in owners:
+                g.add_edge(a, eq.owner)
+            elif a not in known:
+                raise EquationError(f"'{a}' used in the equation of '{eq.owner}' ({eq.origin}) is never computed; "
+                                    "is it a signal of another model?")
+    program: list = []
+    cond = nx.condensation(g)
+    members = nx.get_node_attributes(cond, "members")
+    for c in nx.topological_sort(cond):
+        mem = members[c]
+        if len(mem) == 1:
+            (v,) = mem
+            eq = owners[v]
+            if eq.kind == "assign" and not g.has_edge(v, v):
+                program.append(Assign(v, eq.expr, eq.origin))
+                continue
+        program.append(make_block(g.subgraph(mem).copy(), [owners[v] for v in mem], owners))
+    return program
+
+
+def _tear_priority(sym: sp.Symbol, eq: Equation, sub: nx.DiGraph) -> tuple:
+    n = sym.name
+    return (n.startswith("der("), n.startswith("dot("), sub.in_degree(sym) * sub.out_degree(sym))
+
+
+def make_block(sub: nx.DiGraph, eqs: list[Equation], owners: dict) -> Block:
+    mem = {eq.owner: eq for eq in eqs}
+    tears = [eq.owner for eq in eqs if eq.kind == "residual"]
+    rest = sub.copy()
+    rest.remove_nodes_from(tears)
+    while True:
+        cyc = [c for c in nx.strongly_connected_components(rest)
+               if len(c) > 1 or any(rest.has_edge(v, v) for v in c)]
+        if not cyc:
+            break
+        for c in cyc:
+            best = max(sorted(c, key=lambda s: s.name), key=lambda s: _tear_priority(s, mem[s], rest))
+            tears.append(best)
+            rest.remove_node(best)
+    order = list(nx.topological_sort(rest))
+    inner = [Assign(v, mem[v].expr, mem[v].origin) for v in order]
+    index = {tv: k for k, tv in enumerate(tears)}
+    in_block = set(mem)
+    # forward propagation of d(var)/d(tear)
+    coef: dict = {tv: {k: sp.Integer(1)} for tv, k in index.items()}
+    jac: list[Assign] = []
+    linear = True
+
+    def coeffs_of(expr: sp.Expr) -> dict:
+        nonlocal linear
+        out: dict = {}
+        for a in expr.free_symbols & in_block:
+            d = sp.diff(expr, a)
+            if d == 0:
+                continue
+            if d.free_symbols & in_block:
+                linear = False
+            for k, c in coef.get(a, {}).items():
+                out[k] = out.get(k, 0) + d * c
+        return out
+
+    for a in inner:
+        cs = coeffs_of(a.expr)
+        dd = {}
+        for k, c in cs.items():
+            c = sp.sympify(c)
+            if c == 0:
+                continue
+            if c.is_Symbol or c.is_Number:
+                dd[k] = c
+            else:
+                s = sp.Symbol(f"d({a.symbol.name})/d({tears[k].name})", real=True)
+                jac.append(Assign(s, c, a.origin))
+                dd[k] = s
+        coef[a.symbol] = dd
+    residuals = []
+    entries = []
+    for tv in tears:
+        eq = mem[tv]
+        if eq.kind == "assign":
+            r = tv - eq.expr
+        else:
+            r = eq.expr
+        residuals.append(r)
+        row = {k: sp.sympify(c) for k, c in coeffs_of(r).items()}
+        entries.append({k: c for k, c in row.items() if c != 0})
+    for i, row in enumerate(entries):
+        if not row:
+            origin = mem[tears[i]].origin
+            raise EquationError(
+                f"structurally singular equations at '{origin}': '{tears[i]}' cannot be determined "
+                "(e.g. a junction with no inertia or compliance to fix its flow or effort)")
+    return Block(tears, inner, residuals, jac, entries, linear, sorted({eq.origin for eq in eqs}))
+
+
+def check_structure(sysm: EquationSystem) -> None:
+    for blk in sysm.blocks:
+        if not blk.linear:
+            sysm.notes.append(
+                f"nonlinear algebraic loop of size {blk.size} through {', '.join(blk.origins[:6])}"
+                f"{' ...' if len(blk.origins) > 6 else ''}: solved numerically (Newton) at every step")
+
+
+def derive_equations(cg: CausalGraph) -> EquationSystem:
+    """Equations of a causal bond graph (see the module docstring)."""
+    return _Builder(cg).build()
+
+
+def compile_model(model: Model) -> EquationSystem:
+    """Causality and equations in one call."""
+    return derive_equations(assign_causality(model))
