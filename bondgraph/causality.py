@@ -223,6 +223,8 @@ class _Assigner:
             if k == "TF":
                 return [(b1, el), (b2, b2.other(el))]
             return [(b1, el), (b2, el)]
+        if k == "R" and b and el.options.get("causality") in ("resistance", "conductance"):
+            return [(b[0], el if el.options["causality"] == "resistance" else b[0].other(el))]
         if k == "C" and el.law is not None and el.value is None and el.inverse_law is None:
             return [(b[0], el)] if b else []  # nonlinear C only in integral causality
         if k == "I" and el.law is not None and el.value is None and el.inverse_law is None:
@@ -297,14 +299,20 @@ class _Assigner:
                     span=el.span, path=el.name)
             if el.is_junction and not el.bonds:
                 raise CausalityError(f"junction '{el.name}' has no bonds", span=el.span, path=el.name)
-        # 1. fixed
+        # 1. fixed: all hard requirements first, then one propagation
+        fixed: list[tuple[Bond, Element, Element]] = []
         for el in els:
-            req = self.fixed_requirements(el)
-            if req:
-                self.force(req, el)
+            fixed += [(b, s, el) for b, s in self.fixed_requirements(el)]
         for b in m.bonds:
             if b.fixed and b.effort_from is not None:
-                self.force([(b, b.effort_from)], b.effort_from)
+                fixed.append((b, b.effort_from, b.effort_from))
+        for b, s, el in fixed:
+            self.root = el
+            try:
+                self.assign(b, s)
+            except _Conflict as c:
+                raise self.conflict_error(c, el) from None
+        self.force([], None)
         # 2. preferences
         for b in m.bonds:
             if not b.fixed and b.effort_from is not None and b not in self.setter:

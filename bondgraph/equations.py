@@ -444,7 +444,8 @@ class _Builder:
         self.add_vec(getattr(strong, summed), -sign[strong] * total, el.name)
 
     def virtual(self) -> None:
-        for v in self.cg.virtual:
+        order = {el: k for k, el in enumerate(self.model.elements.values())}
+        for v in sorted(self.cg.virtual, key=lambda v: order.get(v.junction, 0)):
             b = v.bond
             el = v.element
             if v.kind == "Sf":
@@ -516,6 +517,9 @@ class _Builder:
         for el in m.elements.values():
             self.element(el)
         self.virtual()
+        for name, (syms, exprs, _span) in m.definitions.items():
+            for sym, ex in zip(syms, exprs):
+                self.add(sym, ex, "assign", name)
         for it in m.integrators.values():
             syms = sp.Matrix([it.symbol]) if not isinstance(it.symbol, sp.MatrixBase) else it.symbol
             exprs = it.expr if isinstance(it.expr, sp.MatrixBase) else sp.Matrix([it.expr])

@@ -221,6 +221,7 @@ class Model:
         self.integrators: dict[str, Integrator] = {}
         self.outputs: dict[str, Output] = {}
         self.signals: dict[str, sp.Matrix] = {}  # named signal expressions (sensors etc.)
+        self.definitions: dict[str, tuple] = {}  # name -> (symbols, exprs, span)
         self.t = t
 
     # ------------------------------------------------------------------ naming
@@ -421,6 +422,31 @@ class Model:
         """Name a signal expression (for documentation and outputs)."""
         self.signals[name] = expr
         return expr
+
+    def define(self, name: str, expr: Any, span: SourceSpan | None = None) -> sp.Matrix | sp.Expr:
+        """A named algebraic signal ``name = expr``, computed once in the program.
+
+        Returns its symbol (or a Matrix of symbols ``name[i]`` / ``name[i,j]``),
+        which other expressions can use; this keeps products such as chained
+        rotation matrices from being expanded into one large expression.
+        """
+        if name in self.definitions or name in self.integrators:
+            raise ElaborationError(f"duplicate signal '{name}'", span=span)
+        e = expr if isinstance(expr, sp.MatrixBase) else sp.sympify(expr)
+        if isinstance(e, sp.MatrixBase) and e.shape != (1, 1):
+            r, c = e.shape
+            if c == 1:
+                syms = sp.Matrix([sp.Symbol(f"{name}[{i}]", real=True) for i in range(r)])
+            else:
+                syms = sp.Matrix(r, c, [sp.Symbol(f"{name}[{i},{j}]", real=True)
+                                         for i in range(r) for j in range(c)])
+            self.definitions[name] = (syms, sp.Matrix(e), span)
+            return syms
+        if isinstance(e, sp.MatrixBase):
+            e = e[0, 0]
+        sym = sp.Symbol(name, real=True)
+        self.definitions[name] = (sp.Matrix([sym]), sp.Matrix([e]), span)
+        return sym
 
     def integrator(self, name: str, expr: Any, initial: Any = 0.0, unit: str | None = None,
                    span: SourceSpan | None = None) -> sp.Matrix | sp.Expr:
