@@ -1,0 +1,133 @@
+"""Plots of simulation results (matplotlib).
+
+Stage: takes a :class:`~bondgraph.simulate.SimulationResult` and returns a
+:class:`matplotlib.figure.Figure` (optionally saved to PNG, SVG or PDF).
+Computation lives in :mod:`bondgraph.simulate`; this module only draws.
+
+Signals are grouped into subplots that share the time axis: by unit when
+the result knows the units (``result.info["units"]``, a ``{name: unit}``
+mapping), with the elements of a vector signal (``x[0]``, ``x[1]``, ...)
+always kept together; without units every signal (or vector) gets its own
+subplot, and beyond :data:`MAX_SUBPLOTS` groups everything shares one axes.
+"""
+from __future__ import annotations
+
+import os
+import re
+import sys
+from pathlib import Path
+from typing import Sequence
+
+__all__ = ["plot_result", "MAX_SUBPLOTS", "SAVE_FORMATS"]
+
+#: more groups than this are drawn on a single shared axes
+MAX_SUBPLOTS = 6
+#: file suffixes :func:`plot_result` can write
+SAVE_FORMATS = (".png", ".svg", ".pdf")
+
+_INDEXED = re.compile(r"^(.*)\[(\d+)\]$")
+
+
+def _figure(n_rows: int, interactive: bool):
+    """A figure with ``n_rows`` stacked axes; pyplot only for interactive use."""
+    if interactive:
+        import matplotlib
+
+        if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")
+                or os.environ.get("MPLBACKEND") or "matplotlib.pyplot" in sys.modules):
+            matplotlib.use("Agg")  # headless: no GUI backend to try
+        import matplotlib.pyplot as plt
+
+        fig, axes = plt.subplots(n_rows, 1, sharex=True, squeeze=False,
+                                 figsize=(8, 1.2 + 2.2 * n_rows))
+    else:
+        from matplotlib.backends.backend_agg import FigureCanvasAgg
+        from matplotlib.figure import Figure
+
+        fig = Figure(figsize=(8, 1.2 + 2.2 * n_rows))
+        FigureCanvasAgg(fig)
+        axes = fig.subplots(n_rows, 1, sharex=True, squeeze=False)
+    return fig, [row[0] for row in axes]
+
+
+def _groups(names: Sequence[str], units: dict) -> list[tuple[str | None, list[str]]]:
+    """Ordered (unit, names) groups."""
+    def base(n: str) -> str:
+        m = _INDEXED.match(n)
+        return m.group(1) if m else n
+
+    groups: dict = {}
+    order: list = []
+    for n in names:
+        u = units.get(n) or units.get(base(n))
+        key = ("unit", u) if units and u else ("name", base(n))
+        if key not in groups:
+            groups[key] = []
+            order.append(key)
+        groups[key].append(n)
+    return [(k[1] if k[0] == "unit" else (units.get(k[1]) if units else None), groups[k]) for k in order]
+
+
+def plot_result(result, names: Sequence[str] | None = None, path=None, title: str | None = None):
+    """Plot signals of a simulation result against time.
+
+    Parameters
+    ----------
+    result : SimulationResult
+    names : sequence of str, optional
+        Signals to plot; default: the outputs, or the states when the model
+        declares no outputs.
+    path : str or Path, optional
+        Save the figure there; the suffix (``.png``, ``.svg``, ``.pdf``)
+        picks the format.
+    title : str, optional
+        Figure title.
+
+    Returns
+    -------
+    matplotlib.figure.Figure
+    """
+    from .errors import SimulationError
+
+    if names is None:
+        names = list(result.output_names) or list(result.state_names) or \
+            [n for n in result.names]
+    names = list(names)
+    missing = [n for n in names if n not in result]
+    if missing:
+        raise SimulationError(f"cannot plot {', '.join(missing)}: no such signal "
+                              f"(have: {', '.join(result.names)})")
+    if path is not None:
+        suffix = Path(path).suffix.lower()
+        if suffix not in SAVE_FORMATS:
+            raise SimulationError(f"cannot save a plot as '{suffix or path}' (use {', '.join(SAVE_FORMATS)})")
+    units = dict(result.info.get("units", {}) or {})
+    groups = _groups(names, units) if names else [(None, [])]
+    shared = len(groups) > MAX_SUBPLOTS
+    if shared:
+        groups = [(None, names)]
+    fig, axes = _figure(len(groups), interactive=path is None)
+    t = result.time
+    for ax, (unit, members) in zip(axes, groups):
+        for n in members:
+            u = units.get(n)
+            label = n if shared or not u or u == unit else f"{n} [{u}]"
+            if shared and u:
+                label = f"{n} [{u}]"
+            ax.plot(t, result[n], label=label, linewidth=1.4)
+        if unit and not shared:
+            ax.set_ylabel(f"[{unit}]")
+        elif len(members) == 1:
+            ax.set_ylabel(members[0])
+        ax.grid(True, alpha=0.3)
+        if len(members) > 1 or unit or shared:
+            ax.legend(loc="best", fontsize="small", frameon=False)
+    axes[-1].set_xlabel("time [s]")
+    if len(t):
+        axes[-1].set_xlim(t[0], t[-1])
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(str(path))
+    return fig

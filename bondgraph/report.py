@@ -1,0 +1,361 @@
+"""Human- and machine-readable reports of an equation system.
+
+Stage: takes an :class:`~bondgraph.equations.EquationSystem` and returns text
+(:func:`equations_text`), LaTeX (:func:`equations_latex`) or a JSON-ready
+``dict`` (:func:`equations_json`).  Nothing is computed here: the report
+lists what :func:`~bondgraph.equations.derive_equations` produced — states,
+inputs, parameters, the causal equations in program order (assignments and
+algebraic blocks), outputs and notes.
+
+An algebraic block whose tear variables include state derivatives
+``der(x)`` is the implicit form ``M(x)·der(x) = f`` (derivative causality or
+Karnopp generalised velocities); the report says so explicitly.
+"""
+from __future__ import annotations
+
+import math
+import re
+from typing import Any
+
+import sympy as sp
+
+__all__ = ["equations_text", "equations_latex", "equations_json", "summary"]
+
+IMPLICIT_NOTE = "implicit form M(x)·der(x) = f"
+
+
+# ------------------------------------------------------------------ helpers
+def _number(v: Any) -> Any:
+    """A JSON-friendly number, or the expression as a string."""
+    if isinstance(v, sp.Basic):
+        if v.is_number:
+            try:
+                return float(v)
+            except TypeError:
+                return str(v)
+        return str(v)
+    try:
+        f = float(v)
+    except (TypeError, ValueError):
+        return str(v)
+    return f
+
+
+def _fmt_number(v: Any) -> str:
+    n = _number(v)
+    if isinstance(n, float):
+        if math.isfinite(n) and n == int(n) and abs(n) < 1e15:
+            return str(int(n))
+        return f"{n:.6g}"
+    return str(n)
+
+
+def _is_der(sym: sp.Symbol) -> bool:
+    return sym.name.startswith("der(")
+
+
+def _target_name(sym: sp.Symbol) -> str:
+    return sym.name
+
+
+def _block_is_implicit(block) -> bool:
+    return any(_is_der(v) for v in block.tears)
+
+
+def _steps(system) -> list[dict]:
+    """The program as plain dicts (shared by the three formats)."""
+    out = []
+    for st in system.program:
+        if hasattr(st, "symbol"):
+            out.append({"type": "assign", "target": st.symbol, "expr": st.expr, "origin": st.origin})
+        else:
+            out.append({
+                "type": "block",
+                "size": st.size,
+                "linear": bool(st.linear),
+                "implicit": _block_is_implicit(st),
+                "tears": list(st.tears),
+                "inner": [{"target": a.symbol, "expr": a.expr, "origin": a.origin} for a in st.inner],
+                "residuals": list(st.residuals),
+                "origins": list(st.origins),
+            })
+    return out
+
+
+def summary(system) -> dict:
+    """Counts and structural facts used by ``bondgraph check``.
+
+    Returns a dict with ``states``, ``inputs``, ``parameters``, ``outputs``
+    (counts), ``derivative_causality`` (element names), ``virtual`` (names
+    of generalised velocities/efforts), ``algebraic_loops`` (list of
+    ``(size, linear, implicit, origins)``) and ``explicit`` (bool).
+    """
+    cg = system.causal_graph
+    loops = [(b.size, bool(b.linear), _block_is_implicit(b), list(b.origins)) for b in system.blocks]
+    return {
+        "name": system.name,
+        "states": len(system.states),
+        "inputs": len(system.inputs),
+        "parameters": len(system.parameters),
+        "outputs": len(system.outputs),
+        "elements": len(system.model.elements),
+        "bonds": len(system.model.bonds),
+        "derivative_causality": [e.name for e in cg.derivative],
+        "virtual": [v.element.name for v in cg.virtual],
+        "algebraic_loops": loops,
+        "explicit": bool(system.is_explicit),
+    }
+
+
+def _form_line(system) -> str:
+    n = len(system.states)
+    if system.is_explicit:
+        return f"explicit ODE der(x) = f(x, u, t) with {n} state{'s' if n != 1 else ''}"
+    return f"{IMPLICIT_NOTE} with {n} state{'s' if n != 1 else ''} (M solved at every step)"
+
+
+# --------------------------------------------------------------------- text
+def equations_text(system) -> str:
+    """The equations of ``system`` as plain text.
+
+    Sections: header, states (initial value and kind), inputs, parameters,
+    equations in program order, outputs, notes.
+    """
+    lines: list[str] = [f"model {system.name}", f"  {_form_line(system)}", ""]
+
+    def unit(u):
+        return f" [{u}]" if u else ""
+
+    lines.append(f"states ({len(system.states)}):")
+    w = max((len(s.name) for s in system.states), default=0)
+    for s in system.states:
+        where = f" of {s.element}" if s.element and s.element != s.name else ""
+        lines.append(f"  {s.name.ljust(w)}  initial {_fmt_number(s.initial)}{unit(s.unit)}  ({s.kind}{where})")
+    if not system.states:
+        lines.append("  (none)")
+    lines.append("")
+    lines.append(f"inputs ({len(system.inputs)}):")
+    for name, _sym, default, u in system.inputs:
+        lines.append(f"  {name}{unit(u)}  default {_fmt_number(default)}")
+    if not system.inputs:
+        lines.append("  (none)")
+    lines.append("")
+    lines.append(f"parameters ({len(system.parameters)}):")
+    for name, _sym, value, u in system.parameters:
+        lines.append(f"  {name} = {_fmt_number(value)}{unit(u)}")
+    if not system.parameters:
+        lines.append("  (none)")
+    lines.append("")
+    cg = system.causal_graph
+    if cg.derivative:
+        lines.append("derivative causality: " + ", ".join(f"{e.kind}:{e.name}" for e in cg.derivative))
+    if cg.virtual:
+        lines.append("generalised velocities/efforts (Karnopp): " + ", ".join(v.element.name for v in cg.virtual))
+    if cg.derivative or cg.virtual:
+        lines.append("")
+    lines.append("equations (causal order):")
+    steps = _steps(system)
+    width = max((len(s["target"].name) for s in steps if s["type"] == "assign"), default=0)
+    width = min(width, 32)
+    for s in steps:
+        if s["type"] == "assign":
+            lhs = _target_name(s["target"]).ljust(width)
+            origin = f"    # {s['origin']}" if s["origin"] else ""
+            lines.append(f"  {lhs} = {s['expr']}{origin}")
+            continue
+        kind = "linear" if s["linear"] else "nonlinear, solved by Newton"
+        head = f"  algebraic loop of size {s['size']} ({kind})"
+        if s["implicit"]:
+            head += f": {IMPLICIT_NOTE}"
+        lines.append(head + ":")
+        lines.append("    tears: " + ", ".join(v.name for v in s["tears"]))
+        for a in s["inner"]:
+            origin = f"    # {a['origin']}" if a["origin"] else ""
+            lines.append(f"    {a['target'].name} = {a['expr']}{origin}")
+        for r in s["residuals"]:
+            lines.append(f"    0 = {r}")
+        if s["origins"]:
+            lines.append("    from: " + ", ".join(s["origins"]))
+    lines.append("")
+    lines.append(f"outputs ({len(system.outputs)}):")
+    for name, expr, u in system.outputs:
+        lines.append(f"  {name}{unit(u)} = {expr}")
+    if not system.outputs:
+        lines.append("  (none)")
+    if system.notes:
+        lines.append("")
+        lines.append("notes:")
+        for n in system.notes:
+            lines.append(f"  - {n}")
+    return "\n".join(lines) + "\n"
+
+
+# -------------------------------------------------------------------- LaTeX
+_INDEX = re.compile(r"^(.*)\[(\d+)\]$")
+
+
+def _tex_escape(s: str) -> str:
+    return s.replace("\\", r"\backslash ").replace("_", r"\_").replace("#", r"\#").replace("%", r"\%") \
+        .replace("&", r"\&").replace("$", r"\$").replace("{", r"\{").replace("}", r"\}")
+
+
+def _latex_name(name: str) -> str:
+    """LaTeX for a program variable name such as ``L1.p``, ``der(C1.q)``, ``b3.e[1]``."""
+    for prefix, macro in (("der(", r"\dot"), ("dot(", r"\dot")):
+        if name.startswith(prefix) and name.endswith(")"):
+            return macro + "{" + _latex_name(name[len(prefix):-1]) + "}"
+    if name.startswith("out:"):
+        return r"y_{\mathrm{" + _tex_escape(name[4:]) + "}}"
+    idx = None
+    m = _INDEX.match(name)
+    if m:
+        name, idx = m.group(1), m.group(2)
+    if "." in name:
+        path, var = name.rsplit(".", 1)
+        var_tex = sp.latex(sp.Symbol(var)) if var.isidentifier() else r"\mathrm{" + _tex_escape(var) + "}"
+        sub = r"\mathrm{" + _tex_escape(path) + "}"
+        if idx is not None:
+            sub += "," + idx
+        return f"{{{var_tex}}}_{{{sub}}}"
+    base = sp.latex(sp.Symbol(name)) if name.isidentifier() else r"\mathrm{" + _tex_escape(name) + "}"
+    if idx is not None:
+        return f"{{{base}}}_{{{idx}}}"
+    return base
+
+
+def _symbol_names(system) -> dict:
+    names: dict = {}
+    exprs: list = []
+    for s in _steps(system):
+        if s["type"] == "assign":
+            exprs += [s["target"], s["expr"]]
+        else:
+            exprs += list(s["tears"]) + list(s["residuals"])
+            for a in s["inner"]:
+                exprs += [a["target"], a["expr"]]
+    exprs += [e for _n, e, _u in system.outputs]
+    exprs += [sym for _n, sym, *_ in system.inputs] + [sym for _n, sym, *_ in system.parameters]
+    exprs += [s.symbol for s in system.states]
+    for e in exprs:
+        for sym in sp.sympify(e).free_symbols:
+            if isinstance(sym, sp.Symbol) and sym not in names:
+                names[sym] = _latex_name(sym.name)
+    return names
+
+
+def equations_latex(system, standalone: bool = False) -> str:
+    """The equations of ``system`` as LaTeX (``align*`` environments).
+
+    Parameters
+    ----------
+    standalone : bool
+        Wrap the result in a complete ``article`` document.
+    """
+    names = _symbol_names(system)
+
+    def tex(e) -> str:
+        return sp.latex(sp.sympify(e), symbol_names=names)
+
+    def unit(u):
+        return rf"\ [\mathrm{{{_tex_escape(u)}}}]" if u else ""
+
+    out: list[str] = [f"% equations of model {system.name}: {_form_line(system)}"]
+    out.append(r"\paragraph{States}")
+    if system.states:
+        out.append(r"\begin{align*}")
+        rows = [rf"{tex(s.symbol)}(0) &= {tex(sp.sympify(s.initial))}{unit(s.unit)}"
+                rf" && \text{{{_tex_escape(s.kind)}}}" for s in system.states]
+        out.append(" \\\\\n".join(rows))
+        out.append(r"\end{align*}")
+    else:
+        out.append("none")
+    if system.inputs:
+        out.append(r"\paragraph{Inputs} $" + ", ".join(tex(sym) + unit(u) for _n, sym, _d, u in system.inputs) + "$")
+    if system.parameters:
+        out.append(r"\paragraph{Parameters}")
+        out.append(r"\begin{align*}")
+        out.append(" \\\\\n".join(rf"{tex(sym)} &= {tex(sp.Float(v) if not float(v).is_integer() else sp.Integer(int(v)))}"
+                                  f"{unit(u)}" for _n, sym, v, u in system.parameters))
+        out.append(r"\end{align*}")
+    out.append(r"\paragraph{Equations} (causal order)")
+    rows: list[str] = []
+
+    def flush():
+        if rows:
+            out.append(r"\begin{align*}")
+            out.append(" \\\\\n".join(rows))
+            out.append(r"\end{align*}")
+            rows.clear()
+
+    for s in _steps(system):
+        if s["type"] == "assign":
+            rows.append(f"{tex(s['target'])} &= {tex(s['expr'])}")
+            continue
+        flush()
+        kind = "linear" if s["linear"] else "nonlinear (Newton)"
+        text = f"Algebraic loop of size {s['size']}, {kind}"
+        if s["implicit"]:
+            text += r", implicit form $M(x)\,\dot{x} = f$"
+        out.append(r"\noindent " + text + ". Tears: $" + ", ".join(tex(v) for v in s["tears"]) + "$.")
+        for a in s["inner"]:
+            rows.append(f"{tex(a['target'])} &= {tex(a['expr'])}")
+        for r in s["residuals"]:
+            rows.append(f"0 &= {tex(r)}")
+        flush()
+    flush()
+    if system.outputs:
+        out.append(r"\paragraph{Outputs}")
+        out.append(r"\begin{align*}")
+        out.append(" \\\\\n".join(rf"{_latex_name('out:' + n)} &= {tex(e)}{unit(u)}" for n, e, u in system.outputs))
+        out.append(r"\end{align*}")
+    if system.notes:
+        out.append(r"\paragraph{Notes}")
+        out.append(r"\begin{itemize}")
+        out += [r"\item " + _tex_escape(n) for n in system.notes]
+        out.append(r"\end{itemize}")
+    body = "\n".join(out) + "\n"
+    if standalone:
+        return ("\\documentclass{article}\n\\usepackage{amsmath}\n\\begin{document}\n"
+                f"\\section*{{Model {_tex_escape(system.name)}}}\n{body}\\end{{document}}\n")
+    return body
+
+
+# --------------------------------------------------------------------- JSON
+def equations_json(system) -> dict:
+    """The equations of ``system`` as a JSON-serialisable ``dict``.
+
+    Expressions are sympy strings (``str(expr)``).  Keys: ``name``, ``form``
+    (``"explicit"`` or ``"implicit"``), ``states``, ``inputs``,
+    ``parameters``, ``equations`` (program order; each ``{"type": "assign",
+    "target", "expr", "origin"}`` or ``{"type": "block", "size", "linear",
+    "implicit", "tears", "inner", "residuals", "origins"}``), ``outputs``,
+    ``derivative_causality``, ``virtual``, ``notes``.
+    """
+    eqs = []
+    for s in _steps(system):
+        if s["type"] == "assign":
+            eqs.append({"type": "assign", "target": s["target"].name, "expr": str(s["expr"]),
+                        "origin": s["origin"]})
+        else:
+            eqs.append({
+                "type": "block", "size": s["size"], "linear": s["linear"], "implicit": s["implicit"],
+                "tears": [v.name for v in s["tears"]],
+                "inner": [{"target": a["target"].name, "expr": str(a["expr"]), "origin": a["origin"]}
+                          for a in s["inner"]],
+                "residuals": [str(r) for r in s["residuals"]],
+                "origins": s["origins"],
+            })
+    cg = system.causal_graph
+    return {
+        "name": system.name,
+        "form": "explicit" if system.is_explicit else "implicit",
+        "states": [{"name": s.name, "initial": _number(s.initial), "kind": s.kind, "element": s.element,
+                    "unit": s.unit, "derivative": s.derivative.name} for s in system.states],
+        "inputs": [{"name": n, "default": _number(d), "unit": u} for n, _s, d, u in system.inputs],
+        "parameters": [{"name": n, "value": _number(v), "unit": u} for n, _s, v, u in system.parameters],
+        "equations": eqs,
+        "outputs": [{"name": n, "expr": str(e), "unit": u} for n, e, u in system.outputs],
+        "derivative_causality": [e.name for e in cg.derivative],
+        "virtual": [v.element.name for v in cg.virtual],
+        "notes": list(system.notes),
+    }
