@@ -1,0 +1,74 @@
+/*
+ * bg_solvers.h -- the ODE integrators behind fmi2DoStep (Co-Simulation).
+ *
+ * Two one-step methods with embedded error control, both integrating
+ * dx/dt = f(t, x) from t0 to EXACTLY t1 (the last step is shortened or
+ * stretched by at most 1 % so that it ends on t1, and t1 itself is returned):
+ *
+ *   bg_ode_dopri5 : Dormand-Prince 5(4), explicit, FSAL (Hairer's DOPRI5
+ *                   coefficients and error estimator).
+ *   bg_ode_rodas4 : RODAS4, a 6-stage L-stable stiffly accurate Rosenbrock
+ *                   method of order 4(3) (Hairer & Wanner, Solving ODEs II,
+ *                   sect. IV.7) using the analytic Jacobian df/dx and a
+ *                   finite-difference df/dt.
+ *
+ * Error norm: sqrt(mean((err_i / (atol + rtol*max(|x0_i|, |x1_i|)))^2)) <= 1.
+ * No dynamic allocation: the caller passes workspace of bg_ode_work_doubles(n)
+ * doubles and n ints.
+ */
+#ifndef BG_SOLVERS_H
+#define BG_SOLVERS_H
+
+#include <stddef.h>
+
+/* Return codes of the integrators. */
+#define BG_ODE_OK 0
+#define BG_ODE_MODEL_ERROR 1     /* f or the Jacobian returned an error code */
+#define BG_ODE_STEP_TOO_SMALL 2  /* step size underflow                       */
+#define BG_ODE_TOO_MANY_STEPS 3  /* max_steps accepted+rejected steps reached  */
+#define BG_ODE_SINGULAR 4        /* Rosenbrock matrix I/(h*gamma) - J singular */
+#define BG_ODE_NONFINITE 5       /* NaN/Inf in f at an accepted point           */
+
+#define BG_ODE_DOPRI5 0
+#define BG_ODE_RODAS4 1
+
+/* Callbacks return 0 on success, BG_ODE_RHS_SOFT when the values are not
+ * finite (the integrator rejects the step and retries with a smaller one;
+ * at an already accepted point this is fatal: BG_ODE_NONFINITE), or any other
+ * nonzero code for a fatal model error (kept in bg_ode.model_status). */
+#define BG_ODE_RHS_SOFT (-1)
+
+/* f(t, x) -> dx. */
+typedef int (*bg_ode_rhs)(void *ctx, double t, const double *x, double *dx);
+/* df/dx at (t, x), row-major n*n; returns 0 or a model error code. */
+typedef int (*bg_ode_jac)(void *ctx, double t, const double *x, double *dfdx);
+
+typedef struct {
+    int n;               /* number of states                                 */
+    double rtol, atol;   /* tolerances                                       */
+    double max_step;     /* upper bound of the internal step, <= 0: none     */
+    double h;            /* in: suggested first step (<= 0: estimate it);
+                            out: step size to try next time                  */
+    long max_steps;      /* limit of internal steps per call (<= 0: 500000)  */
+    /* statistics, accumulated over calls */
+    long n_accepted, n_rejected, n_rhs, n_jac;
+    /* diagnostics of the last failure */
+    int model_status;    /* error code returned by f / jac                   */
+    double t_fail;       /* time at which the failure happened               */
+    /* workspace, owned by the caller */
+    double *work;        /* bg_ode_work_doubles(n) doubles                   */
+    int *iwork;          /* n ints                                           */
+} bg_ode;
+
+size_t bg_ode_work_doubles(int n);
+
+int bg_ode_dopri5(bg_ode *s, bg_ode_rhs f, void *ctx,
+                  double t0, double t1, double *x);
+
+int bg_ode_rodas4(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
+                  double t0, double t1, double *x);
+
+/* Human-readable text of a BG_ODE_* code. */
+const char *bg_ode_strerror(int code);
+
+#endif
