@@ -479,7 +479,7 @@ class _Builder:
             eq = self.owner.get(v)
             if eq is None:
                 raise EquationError(f"internal error: no equation for '{v}'")
-            if v in ders or eq.owner.name.startswith("der("):
+            if v in ders or v.name.startswith(("der(", "dot(")):
                 raise EquationError(
                     f"derivative causality at '{origin_of.get(v, eq.origin)}' needs a second derivative "
                     f"of a state (higher-index model); add compliance or damping to decouple it")
