@@ -313,15 +313,11 @@ def mass_matrix(system: EquationSystem, x, u=None, t: float = 0.0, params=None, 
     The residual is affine in ``der(x)``; M and f are extracted exactly from
     the linear solve inside the program (``M = I`` for an explicit model).
     """
-    from .codegen.python import generate_python  # noqa: F401
-
-    model = compile_backend(system, backend)
+    model = compile_backend(system, "numpy")
     pv = system.parameter_values(params)
     p = np.array([pv[n] for n in system.parameter_names], dtype=float)
-    uu = np.zeros(len(system.inputs)) if u is None else np.asarray(u, dtype=float)
-    from .mass import implicit_form
-
-    return implicit_form(system, np.asarray(x, dtype=float), uu, p, t)
+    uu = np.array([i[2] for i in system.inputs], dtype=float) if u is None else np.asarray(u, dtype=float)
+    return model.implicit_form(t, np.asarray(x, dtype=float), uu, p)
 
 
 def linearize(system: EquationSystem, x0=None, u0=None, t0: float = 0.0, params=None, backend: str = "numpy",

@@ -107,6 +107,34 @@ def _emit_block(b: Block, nm: _Namer, lines: list[str], indent: str) -> None:
         lines.append(indent + s)
 
 
+def _emit_implicit(program: list, nm: _Namer, lines: list[str], ders: set) -> list[tuple]:
+    """Emit the program with the der(x) tears of blocks taken from ``Z``.
+
+    Returns [(tear symbol, residual expression name)] for those blocks, whose
+    residuals are left unsolved and stored in ``_res``.
+    """
+    out = []
+    for st in program:
+        if isinstance(st, Assign):
+            lines.append(f"    {nm.new(st.symbol)} = {nm.expr(st.expr)}")
+            continue
+        dt = [tv for tv in st.tears if tv in ders]
+        if not dt:
+            _emit_block(st, nm, lines, "    ")
+            continue
+        if len(dt) != len(st.tears):
+            raise SimulationError("the implicit form is not available for an algebraic loop that mixes "
+                                  "state derivatives with other unknowns")
+        for tv in st.tears:
+            lines.append(f"    {nm.new(tv)} = Z[{tv.name!r}]")
+        for a in st.inner:
+            lines.append(f"    {nm.new(a.symbol)} = {nm.expr(a.expr)}")
+        for tv, r in zip(st.tears, st.residuals):
+            lines.append(f"    _res[{tv.name!r}] = {nm.expr(r)}")
+            out.append(tv)
+    return out
+
+
 def _prologue(layout: Layout, nm: _Namer) -> list[str]:
     lines = []
     for k in range(len(layout.states)):
@@ -158,6 +186,31 @@ class PythonModel:
     def variables(self, t, x, u, p) -> dict:
         return self._var(t, x, u, p)
 
+    def implicit_form(self, t, x, u, p):
+        """(M, f) with ``M der(x) = f``; exact because the residuals are affine in der(x)."""
+        ders = self.layout.derivatives
+        names = [d.name for d in ders]
+        zero = {n: 0.0 for n in names}
+        base, res0 = self._implicit(t, x, u, p, zero)
+        tears = list(res0)
+        n = len(ders)
+        M = np.eye(n)
+        f = np.array(base, dtype=float)
+        col = {nm_: names.index(nm_) for nm_ in tears}
+        for tn in tears:
+            f[col[tn]] = -res0[tn]
+        for tj in tears:
+            Z = dict(zero)
+            Z[tj] = 1.0
+            vals, res = self._implicit(t, x, u, p, Z)
+            j = col[tj]
+            for i in range(n):
+                if names[i] in col:
+                    M[i, j] = res[names[i]] - res0[names[i]]
+                else:
+                    M[i, j] = -(vals[i] - base[i])
+        return M, f
+
 
 def generate_python(system: EquationSystem) -> PythonModel:
     """Print the program as Python and ``exec`` it."""
@@ -183,6 +236,12 @@ def generate_python(system: EquationSystem) -> PythonModel:
     lines.append("    return {" + ", ".join(items) + "}")
     chunks.append("\n".join(lines))
 
+    nm = _Namer(layout)
+    lines = ["def implicit(t, x, u, p, Z):", "    _res = {}"] + _prologue(layout, nm)
+    _emit_implicit(system.derivative_program(), nm, lines, set(layout.derivatives))
+    lines.append(f"    return [{', '.join(nm.names[d] for d in layout.derivatives)}], _res")
+    chunks.append("\n".join(lines))
+
     src = "\n\n".join(chunks) + "\n"
     ns: dict = {"np": np, "math": math, "_Singular": _Singular, "_NoConvergence": _NoConvergence}
     for name in ("sin", "cos", "tan", "exp", "log", "sqrt", "atan2", "asin", "acos", "atan",
@@ -190,4 +249,6 @@ def generate_python(system: EquationSystem) -> PythonModel:
         ns[name] = getattr(math, name)
     ns["Abs"] = abs
     exec(compile(src, f"<bondgraph:{system.name}>", "exec"), ns)
-    return PythonModel(system, layout, ns["derivatives"], ns["outputs"], ns["variables"], src)
+    model = PythonModel(system, layout, ns["derivatives"], ns["outputs"], ns["variables"], src)
+    model._implicit = ns["implicit"]
+    return model
