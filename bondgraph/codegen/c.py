@@ -1,0 +1,596 @@
+"""The C backend: the equation program printed as C, compiled, loaded with ctypes.
+
+Stage: takes an :class:`~bondgraph.equations.EquationSystem` and returns
+either C source (:func:`generate_c`, one self-contained file implementing the
+contract ``bg_model.h``, shared with the FMU export) or a loaded
+:class:`CModel` (:func:`compile_c_model`) with the same ``derivatives``,
+``outputs`` and ``variables`` functions as the NumPy backend.
+
+The C mirrors :mod:`bondgraph.codegen.python` step by step: one ``double``
+per program variable, algebraic loops and mass-matrix systems solved with
+``bg_lu_solve`` (one Newton step for a linear block, at most 60 for a
+nonlinear one).  ``bg_jacobian`` comes from
+:func:`bondgraph.codegen.jacobian.jacobian_program`.
+
+Compiled libraries are cached in ``$BONDGRAPH_CACHE`` (default
+``~/.cache/bondgraph``) under a hash of the source, the compiler and its
+flags.  The compiler is ``$BONDGRAPH_CC`` or :data:`CC` (``gcc``).
+
+``work`` layout (scratch, ``bg_work_size`` doubles): ``work[0]`` and
+``work[1]`` receive a diagnostic when a function fails (the 1-based block
+number in ``system.blocks`` or the state index, and a reason code); large
+blocks keep their matrices from ``work[2]`` on.
+"""
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import importlib.resources
+import math
+import os
+import shutil
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from typing import Callable
+
+import numpy as np
+import sympy as sp
+from sympy.printing.c import C99CodePrinter, get_math_macros
+
+from ..equations import Assign, Block, EquationSystem
+from ..errors import SimulationError
+from ..model import t as TIME
+from .jacobian import BlockSensitivity, jacobian_program, ordered_jacobian
+from .layout import Layout
+
+__all__ = ["CC", "CompilerUnavailable", "CModel", "generate_c", "compile_c_model", "compiler_command"]
+
+#: The C compiler used when ``$BONDGRAPH_CC`` is not set.
+CC = "gcc"
+#: Programs with more assignments than this are compiled with ``-O1``
+#: (``-O2`` time grows faster than linearly on huge straight-line functions).
+BIG_PROGRAM = 20000
+#: Blocks up to this size keep their matrices on the stack; bigger ones use ``work``.
+STACK_BLOCK = 32
+
+# reason codes written to work[1]
+_SINGULAR, _NAN_MATRIX, _NO_CONVERGENCE, _NAN_DERIVATIVE, _NAN_JACOBIAN = 1, 2, 3, 4, 5
+_WORK_HEADER = 2
+
+
+class CompilerUnavailable(SimulationError):
+    """No working C compiler: the caller may fall back to the NumPy backend."""
+
+
+# ================================================================== printing
+class _CPrinter(C99CodePrinter):
+    def __init__(self, names: dict):
+        super().__init__({"strict": True})
+        self.names = names
+
+    def _print_Symbol(self, expr):  # noqa: N802 (sympy API)
+        try:
+            return self.names[expr]
+        except KeyError:
+            raise SimulationError(f"internal error: no value for '{expr}' in generated C") from None
+
+    def _print_Pow(self, expr, rational=False):  # noqa: N802
+        b, e = expr.as_base_exp()
+        if e == 2:
+            s = self.parenthesize(b, 60)
+            return f"{s}*{s}"
+        if e == -1:
+            return f"1.0/{self.parenthesize(b, 60)}"
+        return super()._print_Pow(expr)
+
+
+class _Namer:
+    """Symbols -> C names: t, x[k], u[k], p[k] and locals v0, v1, ..."""
+
+    def __init__(self, layout: Layout):
+        self.names: dict = {}
+        for s, (arr, k) in layout.sources().items():
+            self.names[s] = "t" if k is None else f"{arr}[{k}]"
+        self.count = 0
+        self.printer = _CPrinter(self.names)
+
+    def new(self, sym: sp.Symbol) -> str:
+        if sym not in self.names:
+            self.names[sym] = f"v{self.count}"
+            self.count += 1
+        return self.names[sym]
+
+    def expr(self, e) -> str:
+        try:
+            return self.printer.doprint(sp.sympify(e))
+        except NotImplementedError as err:  # PrintMethodNotImplementedError
+            first = str(err).splitlines()[0]
+            raise SimulationError(f"cannot write '{e}' as C: {first}") from None
+
+
+def _c_string(s: str) -> str:
+    out = []
+    for ch in s:
+        if ch in '\\"':
+            out.append("\\" + ch)
+        elif 32 <= ord(ch) < 127:
+            out.append(ch)
+        else:
+            out.extend(f"\\{b:03o}" for b in ch.encode("utf-8"))
+    return '"' + "".join(out) + '"'
+
+
+def _c_double(v: float) -> str:
+    v = float(v)
+    if math.isnan(v):
+        return "NAN"
+    if math.isinf(v):
+        return "INFINITY" if v > 0 else "-INFINITY"
+    return repr(v)
+
+
+def _comment(text: str) -> str:
+    return text.replace("*/", "* /").replace("\n", " ")
+
+
+class _Emitter:
+    """Writes program steps as C statements."""
+
+    def __init__(self, system: EquationSystem, nm: _Namer, lines: list):
+        self.nm = nm
+        self.lines = lines
+        self.block_id = {id(b): i + 1 for i, b in enumerate(system.blocks)}
+        self.work = _WORK_HEADER  # doubles of work needed
+
+    def matrices(self, n: int, per: int, ind: str) -> list[str]:
+        """Declarations of `per` n*n matrices J<k>_ and vectors r_, piv_."""
+        out = []
+        if n <= STACK_BLOCK:
+            for k in range(per):
+                out.append(f"{ind}double J{k}_[{n * n}];")
+            out.append(f"{ind}double r_[{n}];")
+        else:
+            self.work = max(self.work, _WORK_HEADER + per * n * n + n)
+            for k in range(per):
+                out.append(f"{ind}double *J{k}_ = work + {_WORK_HEADER + k * n * n};")
+            out.append(f"{ind}double *r_ = work + {_WORK_HEADER + per * n * n};")
+        out.append(f"{ind}int piv_[{n}];")
+        return out
+
+    def fill(self, b: Block, target: str, ind: str) -> None:
+        n = b.size
+        nm, L = self.nm, self.lines
+        L.append(f"{ind}for (int i_ = 0; i_ < {n * n}; ++i_) {target}[i_] = 0.0;")
+        for i, row in enumerate(b.jac_entries):
+            for k in sorted(row):
+                L.append(f"{ind}{target}[{i * n + k}] = {nm.expr(row[k])};")
+
+    def solve(self, b: Block, mat: str, ind: str) -> None:
+        bid = self.block_id[id(b)]
+        self.lines.append(f"{ind}{{ int rc_ = bg_lu_solve({b.size}, {mat}, r_, piv_); "
+                          f"if (rc_) BG__FAIL({bid}, rc_ == 2 ? {_NAN_MATRIX} : {_SINGULAR}); }}")
+
+    def step(self, st, ind: str = "    ") -> None:
+        if isinstance(st, Assign):
+            lhs = self.nm.new(st.symbol)
+            self.lines.append(f"{ind}const double {lhs} = {self.nm.expr(st.expr)};")
+        elif isinstance(st, Block):
+            self.block(st, ind)
+        else:
+            raise SimulationError(f"internal error: unknown program step {st!r}")
+
+    def block(self, b: Block, ind: str) -> None:
+        nm, L = self.nm, self.lines
+        n = b.size
+        bid = self.block_id[id(b)]
+        jac = ordered_jacobian(b)
+        kind = "linear" if b.linear else "nonlinear"
+        L.append(f"{ind}/* block {bid}: {kind}, {n} tear(s); {_comment(', '.join(b.origins[:6]))} */")
+        tn = [nm.new(tv) for tv in b.tears]
+        L.append(f"{ind}double {', '.join(f'{x} = 0.0' for x in tn)};")
+        others = [nm.new(a.symbol) for a in b.inner + jac]
+        for k in range(0, len(others), 16):
+            L.append(f"{ind}double {', '.join(others[k:k + 16])};")
+        L.append(f"{ind}{{")
+        ii = ind + "    "
+        L.extend(self.matrices(n, 1, ii))
+        body = [f"{nm.names[a.symbol]} = {nm.expr(a.expr)};" for a in b.inner]
+        jl = [f"{nm.names[a.symbol]} = {nm.expr(a.expr)};" for a in jac]
+        res = [nm.expr(r) for r in b.residuals]
+        if b.linear:
+            li = ii
+        else:
+            L.append(f"{ii}int ok_ = 0;")
+            L.append(f"{ii}for (int it_ = 0; it_ < 60; ++it_) {{")
+            li = ii + "    "
+        for s in body + jl:
+            L.append(li + s)
+        for i, r in enumerate(res):
+            L.append(f"{li}r_[{i}] = {r};")
+        self.fill(b, "J0_", li)
+        self.solve(b, "J0_", li)
+        for k, x in enumerate(tn):
+            L.append(f"{li}{x} -= r_[{k}];")
+        if not b.linear:
+            L.append(f"{li}double dmax_ = 0.0, tmax_ = 0.0, a_;")
+            for k, x in enumerate(tn):
+                L.append(f"{li}a_ = fabs(r_[{k}]); if (a_ > dmax_ || a_ != a_) dmax_ = a_;")
+                L.append(f"{li}a_ = fabs({x}); if (a_ > tmax_ || a_ != a_) tmax_ = a_;")
+            L.append(f"{li}if (dmax_ <= 1e-12 * (1.0 + tmax_)) {{ ok_ = 1; break; }}")
+            L.append(f"{ii}}}")
+            L.append(f"{ii}if (!ok_) BG__FAIL({bid}, {_NO_CONVERGENCE});")
+        for s in body:
+            L.append(ii + s)
+        L.append(f"{ind}}}")
+
+    def sensitivity(self, s: BlockSensitivity, ind: str) -> None:
+        """Tear sensitivities: J dT/dz_c = -dr/dz_c for every column c."""
+        if not s.columns:
+            return
+        nm, L = self.nm, self.lines
+        b = s.block
+        n = b.size
+        outs = [nm.new(s.tear_sens[k][c]) for c in s.columns for k in range(n)]
+        for k in range(0, len(outs), 16):
+            L.append(f"{ind}double {', '.join(outs[k:k + 16])};")
+        L.append(f"{ind}{{ /* sensitivities of block {self.block_id[id(b)]} */")
+        ii = ind + "    "
+        for a in ordered_jacobian(b):  # J at the solved point
+            L.append(f"{ii}{nm.names[a.symbol]} = {nm.expr(a.expr)};")
+        for a in s.explicit:
+            L.append(f"{ii}const double {nm.new(a.symbol)} = {nm.expr(a.expr)};")
+        L.extend(self.matrices(n, 2, ii))
+        self.fill(b, "J0_", ii)
+        for c in s.columns:
+            L.append(f"{ii}for (int i_ = 0; i_ < {n * n}; ++i_) J1_[i_] = J0_[i_];")
+            for i, row in enumerate(s.rhs):
+                val = f"-({nm.expr(row[c])})" if c in row else "0.0"
+                L.append(f"{ii}r_[{i}] = {val};")
+            self.solve(b, "J1_", ii)
+            for k in range(n):
+                L.append(f"{ii}{nm.names[s.tear_sens[k][c]]} = r_[{k}];")
+        L.append(f"{ind}}}")
+
+
+_HEAD = """\
+/* Generated by bondgraph from model '{name}': do not edit.
+ * Implements the contract of bg_model.h. */
+#include <math.h>
+#include "bg_model.h"
+#include "bg_linalg.h"
+
+{macros}
+#define BG__FAIL(where, why) do {{ work[0] = (where); work[1] = (why); \\
+    return (why) == {sing} ? BG_ERR_SINGULAR : BG_ERR_NAN; }} while (0)
+
+const int bg_nx = {nx}, bg_nu = {nu}, bg_ny = {ny}, bg_np = {np};
+const int bg_work_size = {work};
+const char *const bg_state_names[] = {{{states}}};
+const char *const bg_input_names[] = {{{inputs}}};
+const char *const bg_output_names[] = {{{outputs}}};
+const char *const bg_param_names[] = {{{params}}};
+const double bg_param_defaults[] = {{{pdef}}};
+const double bg_input_defaults[] = {{{udef}}};
+const double bg_state_initial[] = {{{x0}}};
+"""
+
+_SIG = "(double t, const double *x, const double *u, const double *p, {extra}double *work)"
+
+
+def _macro_defines() -> str:
+    """Fallback definitions of the math.h macros sympy's printer uses (not C99)."""
+    seen = {}
+    for value, name in get_math_macros().items():
+        try:
+            seen.setdefault(name, repr(float(value)))
+        except TypeError:
+            continue
+    return "\n".join(f"#ifndef {n}\n#define {n} {v}\n#endif" for n, v in sorted(seen.items()))
+
+
+def _names(items: list[str]) -> str:
+    return ", ".join([_c_string(s) for s in items] + ["0"])
+
+
+def _doubles(vals) -> str:
+    vals = [_c_double(v) for v in vals]
+    return ", ".join(vals) if vals else "0.0"
+
+
+def generate_c(system: EquationSystem, *, model_id: str = "model") -> str:
+    """One self-contained C file defining every symbol of ``bg_model.h``.
+
+    Parameters
+    ----------
+    system : EquationSystem
+    model_id : str
+        Written into the header comment (the symbols themselves are fixed by
+        the contract, so one file per shared library or FMU binary).
+
+    Returns
+    -------
+    str
+        C99 source; include path must contain ``bondgraph/codegen``.
+    """
+    layout = Layout.of(system)
+    nx, nu, ny = len(layout.states), len(layout.inputs), len(layout.outputs)
+    work = _WORK_HEADER
+    fns = []
+    prologue = "    (void)t; (void)x; (void)u; (void)p; (void)work;"
+
+    # --- derivatives
+    nm = _Namer(layout)
+    lines = ["int bg_derivatives" + _SIG.format(extra="double *dx, ") + "\n{", prologue]
+    em = _Emitter(system, nm, lines)
+    for st in system.derivative_program():
+        em.step(st)
+    for k, d in enumerate(layout.derivatives):
+        lines.append(f"    dx[{k}] = {nm.names[d]};")
+    if nx:
+        lines.append(f"    for (int i_ = 0; i_ < {nx}; ++i_) if (!isfinite(dx[i_])) "
+                     f"BG__FAIL(i_, {_NAN_DERIVATIVE});")
+    lines.append("    return BG_OK;\n}")
+    fns.append("\n".join(lines))
+    work = max(work, em.work)
+
+    # --- outputs
+    nm = _Namer(layout)
+    lines = ["int bg_outputs" + _SIG.format(extra="double *y, ") + "\n{", prologue]
+    em = _Emitter(system, nm, lines)
+    for st in system.output_program():
+        em.step(st)
+    for k, o in enumerate(layout.outputs):
+        lines.append(f"    y[{k}] = {nm.names[o]};")
+    lines.append("    return BG_OK;\n}")
+    fns.append("\n".join(lines))
+    work = max(work, em.work)
+
+    # --- jacobian
+    jp = jacobian_program(system)
+    nm = _Namer(layout)
+    lines = ["int bg_jacobian" + _SIG.format(extra="double *dfdx, double *dfdu, double *dydx, double *dydu, ")
+             + "\n{", prologue]
+    em = _Emitter(system, nm, lines)
+    for st in jp.steps:
+        if isinstance(st, BlockSensitivity):
+            em.sensitivity(st, "    ")
+        else:
+            em.step(st)
+    work = max(work, em.work)
+    for rows, names, (nrow) in ((jp.state_rows, ("dfdx", "dfdu"), nx), (jp.output_rows, ("dydx", "dydu"), ny)):
+        for part, (arr, ncol) in enumerate(zip(names, (nx, nu))):
+            if nrow * ncol == 0:
+                continue
+            lines.append(f"    if ({arr}) {{")
+            lines.append(f"        for (int i_ = 0; i_ < {nrow * ncol}; ++i_) {arr}[i_] = 0.0;")
+            for i, row in enumerate(rows):
+                for c in sorted(row):
+                    col = c - nx * part
+                    if 0 <= col < ncol and (c < nx) == (part == 0):
+                        lines.append(f"        {arr}[{i * ncol + col}] = {nm.expr(row[c])};")
+            lines.append(f"        for (int i_ = 0; i_ < {nrow * ncol}; ++i_) if (!isfinite({arr}[i_])) "
+                         f"BG__FAIL(i_, {_NAN_JACOBIAN});")
+            lines.append("    }")
+    lines.append("    return BG_OK;\n}")
+    fns.append("\n".join(lines))
+
+    head = _HEAD.format(
+        name=_comment(f"{system.name} ({model_id})"), macros=_macro_defines(), sing=_SINGULAR,
+        nx=nx, nu=nu, ny=ny, np=len(layout.params), work=work,
+        states=_names(system.state_names), inputs=_names(system.input_names),
+        outputs=_names(system.output_names), params=_names(system.parameter_names),
+        pdef=_doubles(v for _, _, v, _ in system.parameters),
+        udef=_doubles(i[2] for i in system.inputs),
+        x0=_doubles(system.initial_state()),
+    )
+    return head + "\n" + "\n\n".join(fns) + "\n"
+
+
+# ================================================================ compiling
+def codegen_dir() -> Path:
+    """The directory holding ``bg_model.h`` and ``bg_linalg.h``."""
+    return Path(str(importlib.resources.files("bondgraph") / "codegen"))
+
+
+def _cache_dir() -> Path:
+    env = os.environ.get("BONDGRAPH_CACHE")
+    base = Path(env) if env else Path.home() / ".cache" / "bondgraph"
+    try:
+        base.mkdir(parents=True, exist_ok=True)
+        if os.access(base, os.W_OK):
+            return base
+    except OSError:
+        pass
+    alt = Path(tempfile.gettempdir()) / f"bondgraph-{os.getuid() if hasattr(os, 'getuid') else 'user'}"
+    alt.mkdir(parents=True, exist_ok=True)
+    return alt
+
+
+def compiler_command(n_statements: int = 0) -> list[str]:
+    """The compiler and its flags (without file names)."""
+    cc = os.environ.get("BONDGRAPH_CC") or CC
+    opt = "-O1" if n_statements > BIG_PROGRAM else "-O2"
+    return [cc, "-shared", "-fPIC", opt, "-std=c99", f"-I{codegen_dir()}"]
+
+
+def _compile(source: str, n_statements: int, progress: Callable[[str], None] | None) -> Path:
+    cmd = compiler_command(n_statements)
+    headers = "".join((codegen_dir() / h).read_text(encoding="utf-8") for h in ("bg_model.h", "bg_linalg.h"))
+    key = hashlib.sha256("\0".join([source, " ".join(cmd), headers, sys.platform]).encode()).hexdigest()[:20]
+    cache = _cache_dir()
+    so = cache / f"bg_{key}.so"
+    if so.exists():
+        return so
+    if shutil.which(cmd[0]) is None:
+        raise CompilerUnavailable(f"C compiler '{cmd[0]}' not found (set BONDGRAPH_CC to another one)")
+    c_file = cache / f"bg_{key}.c"
+    tmp_c = cache / f"bg_{key}.{os.getpid()}.c"
+    tmp_so = cache / f"bg_{key}.{os.getpid()}.so"
+    tmp_c.write_text(source, encoding="utf-8")
+    if progress is not None:
+        progress(f"compiling C model ({source.count(chr(10))} lines) with {cmd[0]}")
+    t0 = time.perf_counter()
+    try:
+        proc = subprocess.run(cmd + ["-o", str(tmp_so), str(tmp_c), "-lm"], capture_output=True, text=True)
+    except OSError as e:  # missing, not executable, ...
+        tmp_c.unlink(missing_ok=True)
+        raise CompilerUnavailable(f"cannot run C compiler '{cmd[0]}': {e}") from None
+    if proc.returncode != 0:
+        tmp_so.unlink(missing_ok=True)
+        os.replace(tmp_c, c_file)
+        raise SimulationError(
+            f"internal error: the generated C does not compile ({' '.join(cmd)}; source kept in {c_file}):\n"
+            + proc.stderr[-4000:])
+    os.replace(tmp_c, c_file)
+    os.replace(tmp_so, so)
+    if progress is not None:
+        progress(f"compiled in {time.perf_counter() - t0:.2f} s")
+    return so
+
+
+_dbl_p = ctypes.c_void_p
+
+
+class CModel:
+    """A model compiled to a shared library.
+
+    ``derivatives(t, x, u, p) -> dx`` and ``outputs(t, x, u, p) -> y`` call the
+    generated C; ``jacobian(t, x, u, p) -> (A, B, C, D)`` calls
+    ``bg_jacobian``; ``variables(t, x, u, p) -> dict`` uses the NumPy backend.
+    Errors raise :class:`~bondgraph.errors.SimulationError`.
+    """
+
+    backend = "c"
+
+    def __init__(self, system: EquationSystem, library: Path, source: str):
+        self.system = system
+        self.layout = Layout.of(system)
+        self.library = library
+        self.source = source
+        self._lib = lib = ctypes.CDLL(str(library))
+        sig = [ctypes.c_double] + [_dbl_p] * 5
+        for name in ("bg_derivatives", "bg_outputs"):
+            f = getattr(lib, name)
+            f.argtypes = sig
+            f.restype = ctypes.c_int
+        lib.bg_jacobian.argtypes = [ctypes.c_double] + [_dbl_p] * 8
+        lib.bg_jacobian.restype = ctypes.c_int
+        self._der_fn = lib.bg_derivatives
+        self._out_fn = lib.bg_outputs
+        self.nx = ctypes.c_int.in_dll(lib, "bg_nx").value
+        self.nu = ctypes.c_int.in_dll(lib, "bg_nu").value
+        self.ny = ctypes.c_int.in_dll(lib, "bg_ny").value
+        self.np = ctypes.c_int.in_dll(lib, "bg_np").value
+        nwork = ctypes.c_int.in_dll(lib, "bg_work_size").value
+
+        def buf(n):
+            a = np.zeros(max(n, 1))
+            return a, a[:n], a.ctypes.data
+
+        self._xb, self._x, self._xp = buf(self.nx)
+        self._ub, self._u, self._up = buf(self.nu)
+        self._pb, self._p, self._pp = buf(self.np)
+        self._db, self._dx, self._dp = buf(self.nx)
+        self._yb, self._y, self._yp = buf(self.ny)
+        self._wb, _, self._wp = buf(nwork)
+        self._python = None
+
+    # ------------------------------------------------------------- calls
+    def _load(self, x, u, p) -> None:
+        self._x[:] = x
+        self._u[:] = u
+        self._p[:] = p
+
+    def derivatives(self, t, x, u, p) -> np.ndarray:
+        self._x[:] = x
+        self._u[:] = u
+        self._p[:] = p
+        rc = self._der_fn(t, self._xp, self._up, self._pp, self._dp, self._wp)
+        if rc:
+            self._raise(rc, t)
+        return self._dx.copy()
+
+    def outputs(self, t, x, u, p) -> np.ndarray:
+        self._x[:] = x
+        self._u[:] = u
+        self._p[:] = p
+        rc = self._out_fn(t, self._xp, self._up, self._pp, self._yp, self._wp)
+        if rc:
+            self._raise(rc, t)
+        return self._y.copy()
+
+    def jacobian(self, t, x, u, p) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """(A, B, C, D) = (d dx/dx, d dx/du, dy/dx, dy/du) from ``bg_jacobian``."""
+        self._load(x, u, p)
+        nx, nu, ny = self.nx, self.nu, self.ny
+        mats = [np.zeros((nx, nx)), np.zeros((nx, nu)), np.zeros((ny, nx)), np.zeros((ny, nu))]
+        ptrs = [m.ctypes.data if m.size else None for m in mats]
+        rc = self._lib.bg_jacobian(t, self._xp, self._up, self._pp, *ptrs, self._wp)
+        if rc:
+            self._raise(rc, t)
+        return tuple(mats)
+
+    def variables(self, t, x, u, p) -> dict:
+        if self._python is None:
+            from .python import generate_python
+
+            self._python = generate_python(self.system)
+        return self._python.variables(t, x, u, p)
+
+    def _raise(self, rc: int, t: float):
+        where, why = int(self._wb[0]), int(self._wb[1])
+        blocks = self.system.blocks
+        near = ""
+        if why in (_SINGULAR, _NAN_MATRIX, _NO_CONVERGENCE) and 1 <= where <= len(blocks):
+            near = f" (near {blocks[where - 1].origins[:4]!r})"
+        if why == _SINGULAR or rc == 1:
+            msg = f"singular mass matrix or algebraic loop at t={t:g}{near}"
+        elif why == _NO_CONVERGENCE:
+            msg = f"nonlinear algebraic loop did not converge at t={t:g}{near}"
+        elif why == _NAN_MATRIX:
+            msg = f"non-finite value in the matrix of an algebraic loop at t={t:g}{near}"
+        elif why == _NAN_DERIVATIVE:
+            names = self.system.state_names
+            which = f" of '{names[where]}'" if 0 <= where < len(names) else ""
+            msg = f"non-finite derivative{which} at t={t:g} (division by zero or overflow?)"
+        elif why == _NAN_JACOBIAN:
+            msg = f"non-finite Jacobian entry at t={t:g}"
+        else:
+            msg = f"model evaluation failed with code {rc} at t={t:g}"
+        raise SimulationError(msg)
+
+    def __repr__(self) -> str:
+        return f"CModel({self.system.name!r}, {self.library.name})"
+
+
+def _count_statements(system: EquationSystem) -> int:
+    n = 0
+    for st in system.program:
+        n += 1 if isinstance(st, Assign) else len(st.inner) * 2 + len(st.jacobian)
+    return n
+
+
+def compile_c_model(system: EquationSystem, *, progress: Callable[[str], None] | None = None) -> CModel:
+    """Generate, compile (or reuse from the cache) and load the C model.
+
+    Raises
+    ------
+    CompilerUnavailable
+        The compiler is missing or cannot be run.
+    SimulationError
+        The generated code does not compile (a bug: gcc's messages are included).
+    """
+    source = generate_c(system)
+    so = _compile(source, _count_statements(system), progress)
+    try:
+        return CModel(system, so, source)
+    except OSError:
+        so.unlink(missing_ok=True)  # a damaged cache entry: build it again
+        so = _compile(source, _count_statements(system), progress)
+        try:
+            return CModel(system, so, source)
+        except OSError as e:
+            raise SimulationError(f"cannot load the compiled model {so}: {e}") from None
