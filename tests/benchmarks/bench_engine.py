@@ -1,0 +1,180 @@
+"""Engine benchmarks: prints tables; record the figures in docs/benchmarks.md.
+
+Run:  python tests/benchmarks/bench_engine.py [--quick]
+
+* RC ladder of n sections: time to equations (causality + equations) and a
+  10 s simulation; growth exponent fitted on log-log.
+* The simple DC motor BondGraphTools was timed on (V=1, Ra=1, La=0.5, K=0.01,
+  J=0.01, b=0.1): a warm 10 s simulation; the thesis motor separately.
+* Serial chain of N 3D rigid links: time to equations and the cost of one
+  right-hand-side evaluation per backend.
+
+These are measurements, not tests: the machines are shared and noisy, so
+compare ratios taken in one run.
+"""
+from __future__ import annotations
+
+import argparse
+import platform
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
+
+from bondgraph.causality import assign_causality  # noqa: E402
+from bondgraph.equations import derive_equations, compile_model  # noqa: E402
+from bondgraph.model import Model  # noqa: E402
+from bondgraph.simulate import SolverOptions, compile_backend, simulate  # noqa: E402
+
+
+def ladder(n: int) -> Model:
+    m = Model(f"ladder{n}")
+    prev = m.junction1("j0")
+    m.bond(m.Se("U", 1.0), prev)
+    for k in range(n):
+        m.bond(prev, m.R(f"R{k}", 1.0))
+        node = m.junction0(f"n{k}")
+        m.bond(prev, node)
+        m.bond(node, m.C(f"C{k}", 1.0))
+        if k < n - 1:
+            nxt = m.junction1(f"j{k + 1}")
+            m.bond(node, nxt)
+            prev = nxt
+    m.output("v_end", m.effort(node))
+    return m
+
+
+def simple_motor() -> Model:
+    m = Model("simple_motor")
+    u = m.input("V", 1.0)
+    je = m.junction1("e")
+    m.bond(m.Se("V_src", u), je)
+    m.bond(je, m.R("Ra", 1.0))
+    m.bond(je, m.I("La", 0.5))
+    gy = m.GY("K", 0.01)
+    m.bond(je, gy)
+    jm = m.junction1("m")
+    m.bond(gy, jm)
+    m.bond(jm, m.I("J", 0.01))
+    m.bond(jm, m.R("b", 0.1))
+    m.output("omega", m.flow(jm))
+    return m
+
+
+def chain(n: int, seed: int = 1) -> Model:
+    from bondgraph.mechanics import add_serial_chain
+    from bondgraph.reference import random_chain
+
+    m = Model(f"chain{n}")
+    taus = [m.input(f"tau{i + 1}") for i in range(n)]
+    add_serial_chain(m, random_chain(n, seed), torques=taus)
+    return m
+
+
+def timed(fn, *a, repeat: int = 1):
+    best = np.inf
+    out = None
+    for _ in range(repeat):
+        t0 = time.perf_counter()
+        out = fn(*a)
+        best = min(best, time.perf_counter() - t0)
+    return best, out
+
+
+def to_equations(model_fn, n):
+    m = model_fn(n)
+    t0 = time.perf_counter()
+    system = derive_equations(assign_causality(m))
+    return time.perf_counter() - t0, system
+
+
+def slope(ns, ts):
+    ns, ts = np.log(np.asarray(ns, float)), np.log(np.asarray(ts, float))
+    return np.polyfit(ns, ts, 1)[0]
+
+
+def rhs_cost(system, backend):
+    model = compile_backend(system, backend)
+    x = system.initial_state() + 0.1
+    u = np.array([i[2] for i in system.inputs], dtype=float)
+    p = np.array([v for _, _, v, _ in system.parameters], dtype=float)
+    f = model.derivatives
+    f(0.0, x, u, p)
+    n = 2000
+    t0 = time.perf_counter()
+    for _ in range(n):
+        f(0.0, x, u, p)
+    return (time.perf_counter() - t0) / n
+
+
+def backends():
+    out = ["numpy"]
+    try:
+        from bondgraph.codegen.c import compile_c_model  # noqa: F401
+
+        out.append("c")
+    except ImportError:
+        pass
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--quick", action="store_true", help="smaller sizes")
+    args = ap.parse_args()
+    print(f"# machine: {platform.machine()} {platform.processor() or ''} python {platform.python_version()}, "
+          f"{time.strftime('%Y-%m-%d')}")
+
+    sizes = [1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1000] if not args.quick else [1, 4, 16, 32, 128]
+    print("\n## RC ladder: time to equations and a 10 s simulation (BDF, numpy backend)")
+    print(f"{'n':>6} {'equations [s]':>14} {'sim 10 s [s]':>13} {'program steps':>14}")
+    teq = []
+    for n in sizes:
+        t_eq, system = to_equations(ladder, n)
+        if n <= 256:
+            t_eq = min(t_eq, to_equations(ladder, n)[0])
+        teq.append(t_eq)
+        if n <= 256 or not args.quick:
+            t_sim, _ = timed(lambda: simulate(system, 10.0, backend="numpy",
+                                              options=SolverOptions("BDF", 1e-6, 1e-9)))
+        else:
+            t_sim = float("nan")
+        print(f"{n:>6} {t_eq:>14.4f} {t_sim:>13.3f} {len(system.program):>14}")
+    big = [i for i, n in enumerate(sizes) if n >= 32]
+    print(f"growth exponent of time to equations (n >= 32): {slope([sizes[i] for i in big], [teq[i] for i in big]):.2f}")
+
+    print("\n## Simple DC motor (BondGraphTools benchmark model): warm 10 s simulation")
+    system = compile_model(simple_motor())
+    for be in backends():
+        simulate(system, 10.0, backend=be)
+        t, res = timed(lambda: simulate(system, 10.0, backend=be), repeat=20)
+        print(f"{be:>6}: {t * 1e3:.2f} ms  (LSODA, {res.info['nfev']} evaluations)")
+
+    print("\n## Thesis DC motor (stiff shaft, rings at ~1.2 kHz): 1 s simulation")
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+    from test_engine import dc_motor_model
+
+    system = compile_model(dc_motor_model())
+    for be in backends():
+        simulate(system, 1.0, backend=be, inputs={"U": 12.0})
+        t, res = timed(lambda: simulate(system, 1.0, backend=be, inputs={"U": 12.0}), repeat=5)
+        print(f"{be:>6}: {t * 1e3:.2f} ms  (LSODA, {res.info['nfev']} evaluations)")
+
+    Ns = [2, 4, 8, 16, 32] if not args.quick else [2, 4, 8]
+    print("\n## Serial chain of N 3D rigid links: time to equations, one RHS evaluation")
+    bes = backends()
+    print(f"{'N':>4} {'equations [s]':>14} " + " ".join(f"{'rhs ' + b + ' [us]':>16}" for b in bes))
+    tch = []
+    for n in Ns:
+        t_eq, system = to_equations(chain, n)
+        tch.append(t_eq)
+        costs = [rhs_cost(system, b) * 1e6 for b in bes]
+        print(f"{n:>4} {t_eq:>14.3f} " + " ".join(f"{c:>16.1f}" for c in costs))
+    print(f"growth exponent of time to equations: {slope(Ns, tch):.2f}")
+
+
+if __name__ == "__main__":
+    main()
