@@ -1,0 +1,1736 @@
+"""Elaborator: a parsed ``.bg`` module in, a flat :class:`bondgraph.model.Model` out.
+
+Stage: ``ast.Module -> Model`` (the *FlatGraph*).  The elaborator
+
+1. loads the imports (search path of :mod:`.search_path`, cycle detection) and
+   the JSON data tables,
+2. instantiates the top-level component, recursively: parameters (SI values,
+   unit checks), inputs, elements, instances, ports, bonds, loops, integrators
+   and outputs; instance paths such as ``arm.link[2].R`` name everything,
+3. infers the dimension of junctions from their neighbours and checks every
+   bond for domain and dimension compatibility,
+4. builds the :class:`~bondgraph.model.Model`, passing a source span to every
+   call so later stages can point at the line.
+
+Every problem found is collected; at the end one
+:class:`~bondgraph.errors.ElaborationError` holding all diagnostics is raised.
+"""
+from __future__ import annotations
+
+import difflib
+import json
+import math
+import re
+from collections import ChainMap
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Callable
+
+import sympy as sp
+
+from ..errors import BgSyntaxError, BondGraphError, Diagnostic, ElaborationError, SourceSpan
+from ..model import Model, t as TIME
+from . import ast
+from .parser import parse
+from .search_path import find_file, search_path
+from .units import DIMENSIONLESS, Dimension, UnitError, parse_unit, si_unit_name
+
+__all__ = ["elaborate", "load_module", "Elaborator", "DOMAINS", "ELEMENT_KEYWORDS", "FUNCTIONS"]
+
+#: domain tags and their default dimension
+DOMAINS: dict[str, int] = {
+    "electrical": 1, "rotational": 1, "translational": 1, "hydraulic": 1, "thermal": 1,
+    "magnetic": 1, "pneumatic": 1, "chemical": 1, "mechanical": 1, "generic": 1,
+    "rot3": 3, "trans3": 3, "twist": 6, "wrench": 6,
+}
+
+ELEMENT_KEYWORDS = {
+    "Se": "Se", "Sf": "Sf", "C": "C", "I": "I", "R": "R", "TF": "TF", "MTF": "TF",
+    "GY": "GY", "MGY": "GY", "0": "0", "1": "1", "junction0": "0", "junction1": "1",
+}
+
+MAX_LOOP = 10000
+MAX_INSTANCES = 20000
+MAX_EXPONENT = 64
+MAX_DEPTH = 50
+
+_LIT = "lit"  # dimension marker of a plain number literal
+
+
+class _Fail(Exception):
+    """Abort the current statement; the diagnostic (if any) is already recorded."""
+
+
+class _Poison:
+    """A name whose declaration failed: using it reports nothing more."""
+
+
+POISON = _Poison()
+
+
+# ------------------------------------------------------------------ flat IR
+@dataclass(eq=False)
+class FElem:
+    path: str
+    kind: str                      # Se Sf C I R TF GY 0 1
+    span: SourceSpan | None
+    value: Any = None
+    law: Callable | None = None
+    inverse_law: Callable | None = None
+    init: Any = None
+    domain: str | None = None
+    dim: int | None = None         # one-ports and junctions
+    dims: tuple[int, int] | None = None  # TF/GY: (port1, port2)
+    typed_dim: bool = False
+    model_el: Any = None
+    bonds_in: int = 0
+    bonds_out: int = 0
+
+
+@dataclass(eq=False)
+class PortInfo:
+    name: str
+    domain: str | None
+    dim: int | None
+    target: FElem
+    span: SourceSpan | None
+    owner: str
+
+
+@dataclass(eq=False)
+class FBond:
+    tail: FElem
+    head: FElem
+    span: SourceSpan | None
+    effort_from: FElem | None
+    fixed: bool
+    tail_info: tuple[str | None, int | None, str]  # (domain, dim, label) of the tail end
+    head_info: tuple[str | None, int | None, str]
+    tail_port: int = 0   # for two-ports: which port (0 or 1)
+    head_port: int = 0
+
+
+@dataclass(eq=False)
+class FParam:
+    path: str
+    value: float
+    unit: str | None
+    doc: str | None
+    span: SourceSpan | None
+
+
+@dataclass(eq=False)
+class Sensor:
+    what: str       # flow | effort | state
+    elem: FElem
+    span: SourceSpan | None
+    symbol: Any
+
+
+@dataclass(eq=False)
+class DataNode:
+    """A node of a JSON data table."""
+
+    obj: Any
+    label: str
+
+
+@dataclass(eq=False)
+class FileCtx:
+    path: Path | None
+    module: ast.Module
+    components: dict[str, tuple[ast.Component, "FileCtx"]] = field(default_factory=dict)
+    values: dict[str, tuple[Any, Any]] = field(default_factory=dict)
+    dirs: list[Path] = field(default_factory=list)
+
+
+@dataclass(eq=False)
+class Scope:
+    """One component instance during elaboration."""
+
+    prefix: str
+    comp: ast.Component
+    file: FileCtx
+    values: ChainMap
+    members: dict[str, Any] = field(default_factory=dict)
+    ports: dict[str, PortInfo] = field(default_factory=dict)
+    outputs: dict[str, tuple[Any, Any]] = field(default_factory=dict)
+    decl_spans: dict[str, SourceSpan | None] = field(default_factory=dict)
+    loop_depth: int = 0
+
+    @property
+    def label(self) -> str:
+        return self.prefix[:-1] if self.prefix else self.comp.name
+
+
+# --------------------------------------------------------------- functions
+def _m(v) -> sp.Matrix:
+    return v if isinstance(v, sp.MatrixBase) else sp.Matrix([[v]])
+
+
+def _vec3(v, name: str) -> sp.Matrix:
+    if not isinstance(v, sp.MatrixBase) or len(v) != 3 or 1 not in v.shape:
+        raise ValueError(f"{name}() needs a 3-vector")
+    return sp.Matrix(list(v))
+
+
+def _skew(v):
+    a = _vec3(v, "skew")
+    return sp.Matrix([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+
+
+def _rotx(q):
+    c, s = sp.cos(q), sp.sin(q)
+    return sp.Matrix([[1, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _roty(q):
+    c, s = sp.cos(q), sp.sin(q)
+    return sp.Matrix([[c, 0, s], [0, 1, 0], [-s, 0, c]])
+
+
+def _rotz(q):
+    c, s = sp.cos(q), sp.sin(q)
+    return sp.Matrix([[c, -s, 0], [s, c, 0], [0, 0, 1]])
+
+
+def _mdh(alpha, a, d, theta):
+    """Craig's modified DH: Rot(x, alpha) Trans(x, a) Rot(z, theta) Trans(z, d)."""
+    R = _rotx(alpha) * _rotz(theta)
+    p = _mdh_p(alpha, a, d)
+    T = sp.eye(4)
+    T[:3, :3] = R
+    T[:3, 3] = p
+    return T
+
+
+def _mdh_R(alpha, theta):
+    return _rotx(alpha) * _rotz(theta)
+
+
+def _mdh_p(alpha, a, d):
+    return sp.Matrix([a, -sp.sin(alpha) * d, sp.cos(alpha) * d])
+
+
+def _scalar_fn(f):
+    def g(x):
+        if isinstance(x, sp.MatrixBase):
+            return x.applyfunc(f)
+        return f(x)
+    return g
+
+
+def _diag(*args):
+    if len(args) == 1 and isinstance(args[0], sp.MatrixBase):
+        return sp.diag(*list(args[0]))
+    return sp.diag(*[a for a in args])
+
+
+def _size(n):
+    k = int(n)
+    if k < 0 or k > 1000:
+        raise ValueError("size out of range")
+    return k
+
+
+def _norm(v):
+    m = _m(v)
+    return sp.sqrt(sum(x ** 2 for x in m))
+
+
+def _cross(a, b):
+    return _vec3(a, "cross").cross(_vec3(b, "cross"))
+
+
+def _dot(a, b):
+    return (_m(a).T * _m(b))[0, 0] if _m(a).shape == _m(b).shape else _fail_shape("dot")
+
+
+def _fail_shape(name):
+    raise ValueError(f"{name}(): shapes differ")
+
+
+def _inv(m):
+    m = _m(m)
+    if m.shape[0] != m.shape[1]:
+        raise ValueError("inv() needs a square matrix")
+    if m.shape == (1, 1):
+        return sp.Matrix([[1 / m[0, 0]]])
+    if m.shape[0] > 6:
+        raise ValueError("inv() is limited to 6x6 matrices")
+    if m.det() == 0:
+        raise ValueError("matrix is singular")
+    return m.inv()
+
+
+def _det(m):
+    m = _m(m)
+    if m.shape[0] != m.shape[1] or m.shape[0] > 6:
+        raise ValueError("det() needs a square matrix (at most 6x6)")
+    return m.det()
+
+
+def _transpose(m):
+    return _m(m).T
+
+
+def _minmax(f):
+    def g(*args):
+        if len(args) == 1 and isinstance(args[0], sp.MatrixBase):
+            args = tuple(args[0])
+        if not args:
+            raise ValueError("needs at least one argument")
+        return f(*args)
+    return g
+
+
+#: name -> (callable, min args, max args, keeps dimension of first argument)
+FUNCTIONS: dict[str, tuple[Callable, int, int, bool]] = {
+    "sin": (_scalar_fn(sp.sin), 1, 1, False), "cos": (_scalar_fn(sp.cos), 1, 1, False),
+    "tan": (_scalar_fn(sp.tan), 1, 1, False), "asin": (_scalar_fn(sp.asin), 1, 1, False),
+    "acos": (_scalar_fn(sp.acos), 1, 1, False), "atan": (_scalar_fn(sp.atan), 1, 1, False),
+    "atan2": (lambda y, x: sp.atan2(y, x), 2, 2, False),
+    "sinh": (_scalar_fn(sp.sinh), 1, 1, False), "cosh": (_scalar_fn(sp.cosh), 1, 1, False),
+    "tanh": (_scalar_fn(sp.tanh), 1, 1, False), "exp": (_scalar_fn(sp.exp), 1, 1, False),
+    "log": (_scalar_fn(sp.log), 1, 1, False), "sqrt": (_scalar_fn(sp.sqrt), 1, 1, False),
+    "abs": (_scalar_fn(sp.Abs), 1, 1, True), "sign": (_scalar_fn(sp.sign), 1, 1, False),
+    "min": (_minmax(sp.Min), 1, 99, True), "max": (_minmax(sp.Max), 1, 99, True),
+    "skew": (_skew, 1, 1, False), "rotx": (_rotx, 1, 1, False), "roty": (_roty, 1, 1, False),
+    "rotz": (_rotz, 1, 1, False), "mdh": (_mdh, 4, 4, False), "mdh_R": (_mdh_R, 2, 2, False),
+    "mdh_p": (_mdh_p, 3, 3, False), "transpose": (_transpose, 1, 1, True),
+    "inv": (_inv, 1, 1, False), "det": (_det, 1, 1, False), "diag": (_diag, 1, 99, True),
+    "eye": (lambda n: sp.eye(_size(n)), 1, 1, False),
+    "zeros": (lambda n, m=None: sp.zeros(_size(n), _size(n if m is None else m)), 1, 2, False),
+    "ones": (lambda n, m=None: sp.ones(_size(n), _size(n if m is None else m)), 1, 2, False),
+    "norm": (_norm, 1, 1, True), "cross": (_cross, 2, 2, False), "dot": (_dot, 2, 2, False),
+}
+
+#: functions evaluated by the elaborator itself
+SPECIAL = {"flow", "effort", "state", "len"}
+
+CONSTANTS = {"pi": sp.pi}
+
+
+# ---------------------------------------------------------------- elaborator
+def _span_join(a: SourceSpan | None, b: SourceSpan | None) -> SourceSpan | None:
+    if a is None or b is None:
+        return a or b
+    return SourceSpan(a.file, a.line, a.column, b.end_line, b.end_column, a.text)
+
+
+def _is_number(v) -> bool:
+    return isinstance(v, sp.Basic) and not isinstance(v, sp.MatrixBase) and v.is_number
+
+
+def _fmt_dim(d) -> str:
+    return si_unit_name(d) if isinstance(d, Dimension) else "?"
+
+
+class Elaborator:
+    """Turns a root :class:`FileCtx` into a :class:`Model`; see the module docstring."""
+
+    def __init__(self, params: dict | None = None, initial: dict | None = None):
+        self.diags: list[Diagnostic] = []
+        self.params_override = dict(params or {})
+        self.initial_override = dict(initial or {})
+        self.used_params: set[str] = set()
+        self.used_initial: set[str] = set()
+        self.files: dict[str, FileCtx] = {}
+        self.loading: list[str] = []
+        self.syntax: list[Diagnostic] = []
+        # flat IR
+        self.elems: dict[str, FElem] = {}
+        self.bonds: list[FBond] = []
+        self.params: dict[str, FParam] = {}
+        self.param_values: dict[sp.Symbol, float] = {}
+        self.inputs: dict[str, tuple] = {}
+        self.integrators: dict[str, tuple] = {}
+        self.outputs: dict[str, tuple] = {}
+        self.sensors: list[Sensor] = []
+        self.placeholders: dict[sp.Symbol, Any] = {}
+        self.ports: list[PortInfo] = []
+        self.inst_stack: list[str] = []
+        self.n_instances = 0
+        self._counter = 0
+
+    # ---------------------------------------------------------------- errors
+    def error(self, message: str, span: SourceSpan | None, path: str | None = None) -> None:
+        self.diags.append(Diagnostic(message, span, "error", path))
+
+    def fail(self, message: str, span: SourceSpan | None, path: str | None = None):
+        self.error(message, span, path)
+        raise _Fail()
+
+    # ----------------------------------------------------------------- files
+    def load_file(self, path: Path, span: SourceSpan | None = None) -> FileCtx | None:
+        key = str(path.resolve())
+        if key in self.loading:
+            cycle = " -> ".join(Path(p).name for p in self.loading[self.loading.index(key):])
+            self.error(f"cyclic import: {cycle} -> {path.name}", span)
+            return None
+        if key in self.files:
+            return self.files[key]
+        try:
+            text = path.read_text(encoding="utf-8")
+        except (OSError, UnicodeDecodeError) as e:
+            self.error(f"cannot read '{path}': {e}", span)
+            return None
+        return self.load_text(text, str(path), path)
+
+    def load_text(self, text: str, filename: str, path: Path | None = None) -> FileCtx | None:
+        key = str(path.resolve()) if path is not None else f"<text>{filename}"
+        try:
+            module = parse(text, filename)
+        except BgSyntaxError as e:
+            self.syntax.extend(e.diagnostics)
+            return None
+        dirs = search_path(path.parent if path is not None else Path.cwd())
+        ctx = FileCtx(path, module, dirs=dirs)
+        self.files[key] = ctx
+        self.loading.append(key)
+        try:
+            for item in module.items:
+                if isinstance(item, ast.Import):
+                    self._import(ctx, item)
+                elif isinstance(item, ast.Component):
+                    if item.name in ctx.components and ctx.components[item.name][1] is ctx:
+                        prev = ctx.components[item.name][0].span
+                        self.error(f"duplicate component '{item.name}' (first defined at {prev})", item.span)
+                    elif item.name in ELEMENT_KEYWORDS:
+                        self.error(f"'{item.name}' is an element kind and cannot name a component", item.span)
+                    else:
+                        ctx.components[item.name] = (item, ctx)
+                elif isinstance(item, ast.Data):
+                    self._declare_value(ctx.values, item.name, self._load_data(ctx, item), item.span, None)
+                elif isinstance(item, ast.Let):
+                    try:
+                        scope = Scope("", ast.Component("<file>", False, ()), ctx, ChainMap(ctx.values))
+                        self._declare_value(ctx.values, item.name, self.eval(item.expr, scope), item.span, None)
+                    except _Fail:
+                        ctx.values[item.name] = (POISON, None)
+        finally:
+            self.loading.pop()
+        return ctx
+
+    def _import(self, ctx: FileCtx, item: ast.Import) -> None:
+        rel = item.name if item.is_file else item.name.replace(".", "/") + ".bg"
+        found = find_file(rel, ctx.dirs)
+        if found is None:
+            where = ", ".join(str(d) for d in ctx.dirs) or "(empty search path)"
+            self.error(f"cannot find '{rel}' to import (searched {where})", item.span)
+            return
+        sub = self.load_file(found, item.span)
+        if sub is None:
+            return
+        for name, entry in sub.components.items():
+            if entry[1] is not sub:
+                continue  # only the components defined in that file
+            if name in ctx.components and ctx.components[name][0] is not entry[0]:
+                self.error(f"import of '{name}' clashes with another component of that name", item.span)
+                continue
+            ctx.components[name] = entry
+
+    def _load_data(self, ctx: FileCtx, item: ast.Data):
+        found = find_file(item.path, ctx.dirs)
+        if found is None:
+            self.error(f"cannot find data file '{item.path}'", item.span)
+            return (POISON, None)
+        try:
+            obj = json.loads(found.read_text(encoding="utf-8"))
+        except (OSError, UnicodeDecodeError, ValueError) as e:
+            self.error(f"cannot read data file '{item.path}': {e}", item.span)
+            return (POISON, None)
+        return (DataNode(obj, item.name), None)
+
+    # ---------------------------------------------------------- instantiate
+    def instantiate(self, comp: ast.Component, file: FileCtx, prefix: str,
+                    args: dict[str, tuple[ast.Arg, Any, Any]] | None = None,
+                    span: SourceSpan | None = None) -> Scope:
+        self.n_instances += 1
+        if self.n_instances > MAX_INSTANCES:
+            self.fail(f"more than {MAX_INSTANCES} component instances", span)
+        if comp.name in self.inst_stack or len(self.inst_stack) > MAX_DEPTH:
+            self.fail(f"component '{comp.name}' instantiates itself (recursion: "
+                      f"{' -> '.join(self.inst_stack + [comp.name])})", span)
+        self.inst_stack.append(comp.name)
+        scope = Scope(prefix, comp, file, ChainMap({}, file.values))
+        args = dict(args or {})
+        try:
+            self.exec_block(comp.body, scope, args)
+        finally:
+            self.inst_stack.pop()
+        for name, (arg, _, _) in args.items():
+            known = [s.name for s in comp.body if isinstance(s, (ast.Param, ast.Input))]
+            hint = _did_you_mean(name, known)
+            self.error(f"component '{comp.name}' has no parameter or input '{name}'{hint}", arg.span)
+        return scope
+
+    def exec_block(self, stmts, scope: Scope, args: dict) -> None:
+        for st in stmts:
+            try:
+                self.exec_stmt(st, scope, args)
+            except _Fail:
+                pass
+            except RecursionError:
+                self.error("expression nested too deeply", st.span)
+
+    def exec_stmt(self, st: ast.Stmt, scope: Scope, args: dict) -> None:
+        meth = getattr(self, "st_" + type(st).__name__)
+        meth(st, scope, args)
+
+    # -- names
+    def _declare_value(self, values, name: str, val, span, scope: Scope | None) -> None:
+        layer = values.maps[0] if isinstance(values, ChainMap) else values
+        if name in layer or (scope is not None and name in scope.members):
+            self.error(f"duplicate name '{name}'", span)
+            return
+        if name in CONSTANTS or name == "t":
+            self.error(f"'{name}' is a built-in name and cannot be redefined", span)
+            return
+        layer[name] = val
+
+    def _declare_member(self, scope: Scope, name: str, obj, span) -> bool:
+        if name in scope.members or any(name in m for m in scope.values.maps[:-1]):
+            prev = scope.decl_spans.get(name)
+            where = f" (first defined at {prev})" if prev else ""
+            self.error(f"duplicate name '{name}'{where}", span)
+            return False
+        scope.members[name] = obj
+        scope.decl_spans[name] = span
+        return True
+
+    def inst_name(self, n: ast.InstName, scope: Scope) -> str:
+        s = n.base
+        for ix in n.indices:
+            s += f"[{self.const_int(ix, scope)}]"
+        return s
+
+    # -- statements
+    def st_Let(self, st: ast.Let, scope: Scope, args) -> None:
+        try:
+            val = self.eval(st.expr, scope)
+        except _Fail:
+            scope.values.maps[0][st.name] = (POISON, None)
+            raise
+        self._declare_value(scope.values, st.name, val, st.span, scope)
+
+    def st_Data(self, st: ast.Data, scope: Scope, args) -> None:
+        self._declare_value(scope.values, st.name, self._load_data(scope.file, st), st.span, scope)
+
+    def _declared_dim(self, unit: ast.UnitDecl | None):
+        return Dimension(unit.dim) if unit is not None else None
+
+    def _check_unit(self, what: str, name: str, unit: ast.UnitDecl | None, val, dim, span):
+        """Apply a declared unit: scale plain numbers, check known dimensions."""
+        if unit is None:
+            return val, (dim if isinstance(dim, Dimension) else None)
+        ddim = Dimension(unit.dim)
+        if isinstance(dim, Dimension):
+            if dim != ddim:
+                self.fail(f"unit mismatch: {what} '{name}' is declared [{unit.text}] "
+                          f"({_fmt_dim(ddim)}) but its value is in {_fmt_dim(dim)}", span)
+            return val, ddim
+        if unit.factor != 1.0:
+            val = val * sp.Float(unit.factor) if not isinstance(val, DataNode) else val
+        return val, ddim
+
+    def _override(self, path: str, span) -> Any:
+        if path not in self.params_override:
+            return None
+        self.used_params.add(path)
+        v = self.params_override[path]
+        if isinstance(v, str):
+            try:
+                return _parse_quantity(v)
+            except ValueError as e:
+                self.fail(f"bad value for parameter '{path}': {e}", span)
+        if isinstance(v, (list, tuple)):
+            try:
+                return (sp.Matrix(v), None)
+            except Exception:
+                self.fail(f"bad value for parameter '{path}': {v!r}", span)
+        if isinstance(v, bool) or not isinstance(v, (int, float)):
+            self.fail(f"bad value for parameter '{path}': {v!r}", span)
+        if not math.isfinite(float(v)):
+            self.fail(f"bad value for parameter '{path}': {v!r}", span)
+        return (sp.Float(float(v)), None)
+
+    def st_Param(self, st: ast.Param, scope: Scope, args) -> None:
+        path = scope.prefix + st.name
+        try:
+            if scope.loop_depth:
+                self.fail("declare parameters outside 'for' loops", st.span)
+            bound = args.pop(st.name, None)
+            ov = self._override(path, st.span)
+            if ov is not None:
+                val, dim = ov  # overrides are SI: never scaled
+                span = st.span
+                if st.unit is not None:
+                    if isinstance(dim, Dimension) and dim != Dimension(st.unit.dim):
+                        self.fail(f"unit mismatch: parameter '{path}' is declared [{st.unit.text}] but "
+                                  f"the override is in {_fmt_dim(dim)}", st.span)
+                    dim = Dimension(st.unit.dim)
+            else:
+                if bound is not None:
+                    arg, val, dim = bound
+                    span = arg.span
+                else:
+                    val, dim = self.eval(st.default, scope)
+                    span = st.default.span
+                val = self._to_sympy(val, span)
+                if st.unit is None and bound is not None and isinstance(dim, Dimension):
+                    try:
+                        _, ddim = self.eval(st.default, scope)
+                    except _Fail:
+                        ddim = None
+                    if isinstance(ddim, Dimension) and ddim != dim:
+                        self.fail(f"unit mismatch: parameter '{st.name}' of '{scope.comp.name}' is in "
+                                  f"{_fmt_dim(ddim)} but the argument is in {_fmt_dim(dim)}", span)
+                val, dim = self._check_unit("parameter", st.name, st.unit, val, dim, span)
+            self._declare_value(scope.values, st.name, self._make_param(path, val, st, dim, span),
+                                st.span, scope)
+        except _Fail:
+            scope.values.maps[0].setdefault(st.name, (POISON, None))
+            raise
+
+    def _make_param(self, path: str, val, st: ast.Param, dim, span):
+        if isinstance(val, sp.MatrixBase):
+            if val.free_symbols - set(self.param_values):
+                return (val, dim)
+            return (val.xreplace(self.param_values), dim)
+        if not isinstance(val, sp.Basic):
+            self.fail(f"parameter '{st.name}' needs a numeric value", span)
+        free = val.free_symbols
+        if free - set(self.param_values):
+            return (val, dim)  # bound to a signal expression: not a tunable parameter
+        num = val.xreplace(self.param_values)
+        try:
+            f = float(num)
+        except (TypeError, ValueError):
+            self.fail(f"parameter '{st.name}' must be a real number, got {num}", span)
+        if not math.isfinite(f):
+            self.fail(f"parameter '{st.name}' is not finite ({f})", span)
+        unit = si_unit_name(dim) if isinstance(dim, Dimension) else None
+        sym = sp.Symbol(path, real=True)
+        self.params[path] = FParam(path, f, unit, st.doc, st.span)
+        self.param_values[sym] = sp.Float(f)
+        return (sym, dim)
+
+    def st_Input(self, st: ast.Input, scope: Scope, args) -> None:
+        path = scope.prefix + st.name
+        try:
+            if scope.loop_depth:
+                self.fail("declare inputs outside 'for' loops", st.span)
+            bound = args.pop(st.name, None)
+            if bound is not None:
+                arg, val, dim = bound
+                if st.unit is not None and isinstance(dim, Dimension) and dim != Dimension(st.unit.dim):
+                    self.fail(f"unit mismatch: input '{st.name}' is declared [{st.unit.text}] "
+                              f"but the value is in {_fmt_dim(dim)}", arg.span)
+                self._declare_value(scope.values, st.name, (val, dim), st.span, scope)
+                return
+            default = 0.0
+            dim = self._declared_dim(st.unit)
+            if st.default is not None:
+                v, d = self.eval(st.default, scope)
+                v, dim = self._check_unit("input", st.name, st.unit, v, d, st.default.span)
+                default = self.const_float(v, st.default.span, "the default of an input")
+            if path in self.inputs:
+                self.fail(f"duplicate input '{path}'", st.span)
+            unit = si_unit_name(dim) if isinstance(dim, Dimension) else None
+            sym = sp.Symbol(path, real=True)
+            self.inputs[path] = (default, unit, st.doc, st.span)
+            self._declare_value(scope.values, st.name, (sym, dim), st.span, scope)
+        except _Fail:
+            scope.values.maps[0].setdefault(st.name, (POISON, None))
+            raise
+
+    def st_Port(self, st: ast.Port, scope: Scope, args) -> None:
+        if scope.loop_depth:
+            self.fail("declare ports outside 'for' loops", st.span)
+        domain, dim = self.port_type(st.type, scope)
+        target = self.resolve_ref(st.target, scope, for_bond=False)
+        if isinstance(target, PortInfo):
+            target = target.target
+        if not isinstance(target, FElem):
+            self.fail(f"port '{st.name}' must be bound to an element of '{scope.comp.name}'", st.target.span)
+        if target.kind in ("TF", "GY"):
+            self.fail(f"port '{st.name}' is bound to a two-port; bind it to a junction or a one-port",
+                      st.target.span)
+        if domain is not None:
+            if target.domain is not None and target.domain != domain:
+                self.fail(f"domain mismatch: port '{st.name}' is {domain} but '{target.path}' is "
+                          f"{target.domain}", st.span)
+            target.domain = domain
+        info = PortInfo(st.name, domain, dim, target, st.span, scope.label)
+        if st.name in scope.ports or st.name in scope.members:
+            self.fail(f"duplicate name '{st.name}'", st.span)
+        scope.ports[st.name] = info
+        self.ports.append(info)
+
+    def port_type(self, pt: ast.PortType | None, scope: Scope) -> tuple[str | None, int | None]:
+        if pt is None:
+            return None, None
+        dim = None
+        if pt.domain is not None and pt.domain not in DOMAINS:
+            hint = _did_you_mean(pt.domain, list(DOMAINS))
+            self.fail(f"unknown domain '{pt.domain}'{hint} (known: {', '.join(DOMAINS)})", pt.span)
+        if pt.dim is not None:
+            dim = self.const_int(pt.dim, scope)
+            if dim < 1 or dim > 1000:
+                self.fail(f"dimension must be between 1 and 1000, got {dim}", pt.dim.span)
+        elif pt.domain is not None:
+            dim = DOMAINS[pt.domain]
+        return pt.domain, dim
+
+    def st_Decl(self, st: ast.Decl, scope: Scope, args) -> None:
+        if st.kind in ELEMENT_KEYWORDS:
+            self._element(st, scope)
+        elif st.kind in scope.file.components:
+            self._instance(st, scope)
+        else:
+            name = st.kind
+            cands = list(ELEMENT_KEYWORDS) + list(scope.file.components) + sorted(
+                {"param", "input", "port", "let", "output", "integrate", "data", "for"})
+            hint = _did_you_mean(name, cands)
+            if not hint:
+                for d in scope.file.dirs:
+                    if (d / f"{name}.bg").is_file():
+                        hint = f" (did you forget 'import {name}'?)"
+                        break
+            try:
+                nm = self.inst_name(st.name, scope)
+                scope.members.setdefault(nm, POISON)
+            except _Fail:
+                pass
+            self.fail(f"unknown element or component '{name}'{hint}", st.kind_span)
+
+    def _element(self, st: ast.Decl, scope: Scope) -> None:
+        kind = ELEMENT_KEYWORDS[st.kind]
+        name = self.inst_name(st.name, scope)
+        path = scope.prefix + name
+        try:
+            el = self._make_element(st, kind, name, path, scope)
+        except _Fail:
+            scope.members.setdefault(name, POISON)
+            raise
+        if self._declare_member(scope, name, el, st.name.span):
+            self.elems[path] = el
+
+    def _make_element(self, st: ast.Decl, kind: str, name: str, path: str, scope: Scope) -> FElem:
+        if st.args is not None:
+            self.fail(f"an element takes a value ('{st.kind} {name} = ...'), not arguments", st.span)
+        domain, tdim = self.port_type(st.type, scope)
+        el = FElem(path, kind, st.span, domain=domain)
+        if kind in ("0", "1"):
+            if st.value is not None or st.law is not None:
+                self.fail(f"a {kind}-junction takes no value", st.value.span if st.value else st.span)
+            if st.init is not None:
+                self.fail("only C and I elements have an initial state", st.init.span)
+            el.dim = tdim
+            el.typed_dim = tdim is not None
+            return el
+        if st.init is not None and kind not in ("C", "I"):
+            self.fail("only C and I elements have an initial state", st.init.span)
+        value = None
+        if st.value is not None:
+            v, _ = self.eval(st.value, scope)
+            value = self._to_sympy(v, st.value.span)
+        if st.law is not None:
+            if value is not None:
+                self.fail(f"give '{name}' either a value or a law, not both", st.law[0].span)
+            if kind not in ("C", "I", "R"):
+                self.fail(f"only C, I and R elements take a law, not {st.kind}", st.law[0].span)
+        elif value is None:
+            if kind in ("Se", "Sf"):
+                value = sp.Integer(0)
+            else:
+                what = {"C": "capacitance", "I": "inertance", "R": "resistance"}.get(kind, "modulus")
+                self.fail(f"{st.kind} '{name}' needs a value ({what})"
+                          + (" or a law" if kind in ("C", "I", "R") else ""), st.span)
+        # dimensions
+        if kind in ("TF", "GY"):
+            m = value if isinstance(value, sp.MatrixBase) else sp.Matrix([[value]])
+            if m.shape == (1, 1):
+                n = tdim or 1
+                el.dims = (n, n)
+            else:
+                if tdim is not None and tdim != m.shape[1]:
+                    self.fail(f"dimension mismatch: '{name}' is declared with dimension {tdim} "
+                              f"but its modulus is {m.shape[0]}x{m.shape[1]}", st.value.span)
+                el.dims = (m.shape[1], m.shape[0])
+            el.dim = el.dims[0]
+            el.value = m
+        else:
+            vdim = None
+            if isinstance(value, sp.MatrixBase):
+                r, c = value.shape
+                if kind in ("Se", "Sf"):
+                    if c != 1 and r != 1:
+                        self.fail(f"the value of a source must be a scalar or a vector, got {r}x{c}",
+                                  st.value.span)
+                    vdim = max(r, c)
+                    value = sp.Matrix(list(value))
+                else:
+                    if r != c and 1 not in (r, c):
+                        self.fail(f"the parameter of {st.kind} '{name}' must be square, got {r}x{c}",
+                                  st.value.span)
+                    vdim = max(r, c)
+                if vdim == 1:
+                    value = value[0, 0]
+                    vdim = None
+            if vdim is not None and tdim is not None and vdim != tdim:
+                self.fail(f"dimension mismatch: '{name}' is declared with dimension {tdim} "
+                          f"but its value has dimension {vdim}", st.value.span)
+            el.dim = vdim or tdim or 1
+            el.typed_dim = True
+            el.value = value
+            if st.law is not None:
+                self._law(el, st, scope)
+            if st.init is not None:
+                iv, _ = self.eval(st.init, scope)
+                iv = self._to_sympy(iv, st.init.span)
+                if isinstance(iv, sp.MatrixBase):
+                    if len(iv) != el.dim or 1 not in iv.shape:
+                        self.fail(f"dimension mismatch: initial state of '{name}' has {len(iv)} entries, "
+                                  f"the element has dimension {el.dim}", st.init.span)
+                    iv = list(iv) if el.dim > 1 else iv[0]
+                el.init = iv
+            if path in self.initial_override:
+                self.used_initial.add(path)
+                el.init = self.initial_override[path]
+        return el
+
+    def _law(self, el: FElem, st: ast.Decl, scope: Scope) -> None:
+        forms = {"C": {"e": "q"}, "I": {"f": "p"}, "R": {"e": "f", "f": "e"}}[el.kind]
+        seen = set()
+        for eq in st.law:
+            if eq.var not in forms:
+                want = " or ".join(f"{k} = <expression of {v}>" for k, v in forms.items())
+                self.fail(f"a {el.kind} law is written {{ {want} }}", eq.span)
+            if eq.var in seen:
+                self.fail(f"'{eq.var}' is given twice in the law", eq.span)
+            seen.add(eq.var)
+            arg = forms[eq.var]
+            fn = self._make_law(eq.expr, arg, scope, el)
+            # try it once now, so errors point at the line during elaboration
+            probe = sp.Symbol(f"{el.path}.{arg}", real=True)
+            fn(probe if el.dim == 1 else sp.Matrix([sp.Symbol(f"{el.path}.{arg}[{k}]", real=True)
+                                                     for k in range(el.dim)]))
+            if el.kind == "R" and eq.var == "f":
+                el.inverse_law = fn
+            else:
+                el.law = fn
+
+    def _make_law(self, expr: ast.Expr, var: str, scope: Scope, el: FElem) -> Callable:
+        values = scope.values.new_child({})
+        frozen = Scope(scope.prefix, scope.comp, scope.file, values, scope.members, scope.ports,
+                       scope.outputs, scope.decl_spans)
+        elab = self
+
+        def law(x):
+            values.maps[0][var] = (x, None)
+            v, _ = elab.eval(expr, frozen)
+            v = elab._to_sympy(v, expr.span)
+            if isinstance(v, sp.MatrixBase) and v.shape == (1, 1):
+                v = v[0, 0]
+            if elab.placeholders and isinstance(v, sp.Basic):
+                v = v.xreplace(elab.placeholders)
+            return v
+
+        def checked(x):
+            try:
+                return law(x)
+            except _Fail:
+                if elab.diags:
+                    raise ElaborationError(diagnostics=[elab.diags[-1]]) from None
+                raise ElaborationError("cannot evaluate law", span=expr.span) from None
+        # during elaboration, let _Fail propagate so the statement is skipped
+        checked.raw = law  # type: ignore[attr-defined]
+        return _LawFn(law, checked, self)
+
+    def _instance(self, st: ast.Decl, scope: Scope) -> None:
+        comp, file = scope.file.components[st.kind]
+        name = self.inst_name(st.name, scope)
+        if st.value is not None or st.law is not None or st.init is not None:
+            scope.members.setdefault(name, POISON)
+            self.fail(f"a component instance takes arguments ('{st.kind} {name}(p = ...)'), "
+                      f"not a value", (st.value or st.init or st.law[0]).span)
+        if st.type is not None:
+            self.fail("a component instance has no type annotation", st.type.span)
+        args = {}
+        for a in st.args or ():
+            if a.name in args:
+                self.error(f"argument '{a.name}' given twice", a.span)
+                continue
+            try:
+                v, d = self.eval(a.expr, scope)
+            except _Fail:
+                continue
+            args[a.name] = (a, v, d)
+        if name in scope.members:
+            self._declare_member(scope, name, None, st.name.span)
+            raise _Fail()
+        scope.members[name] = POISON
+        scope.decl_spans[name] = st.name.span
+        child = self.instantiate(comp, file, scope.prefix + name + ".", args, st.span)
+        scope.members[name] = child
+
+    def st_Connect(self, st: ast.Connect, scope: Scope, args) -> None:
+        ends = []
+        ok = True
+        for r in st.refs:
+            try:
+                ends.append(self.endpoint(r, scope))
+            except _Fail:
+                ok = False
+                ends.append(None)
+        if not ok:
+            raise _Fail()
+        for k, arrow in enumerate(st.arrows):
+            (a, ainfo), (b, binfo) = ends[k], ends[k + 1]
+            span = _span_join(st.refs[k].span, st.refs[k + 1].span)
+            if a is b:
+                self.error(f"cannot bond '{a.path}' to itself", span)
+                continue
+            effort_from = None
+            if arrow.stroke == "head":
+                effort_from = a
+            elif arrow.stroke == "tail":
+                effort_from = b
+            if st.fixed and effort_from is None:
+                self.error("'fixed' needs a causal stroke: write '->|' or '|->'", span)
+                continue
+            if ainfo[0] and binfo[0] and ainfo[0] != binfo[0]:
+                self.error(f"domain mismatch: '{ainfo[2]}' is {ainfo[0]} but '{binfo[2]}' is {binfo[0]}", span)
+                continue
+            bond = FBond(a, b, span, effort_from, st.fixed, ainfo, binfo)
+            self.bonds.append(bond)
+
+    def endpoint(self, r: ast.Ref, scope: Scope) -> tuple[FElem, tuple]:
+        obj = self.resolve_ref(r, scope, for_bond=True)
+        label = self.ref_label(r, scope)
+        if isinstance(obj, PortInfo):
+            return obj.target, (obj.domain or obj.target.domain, obj.dim, label)
+        if isinstance(obj, FElem):
+            return obj, (obj.domain, None, label)
+        if isinstance(obj, Scope):
+            ports = ", ".join(obj.ports) or "none"
+            self.fail(f"'{label}' is a component instance; bond one of its ports (ports: {ports})", r.span)
+        self.fail(f"'{label}' is not an element or port", r.span)
+
+    def ref_label(self, r: ast.Ref, scope: Scope) -> str:
+        s = r.head
+        for p in r.parts:
+            if isinstance(p, str):
+                s += "." + p
+            else:
+                try:
+                    s += f"[{self.const_int(p, scope)}]"
+                except _Fail:
+                    s += "[?]"
+        return s
+
+    def resolve_ref(self, r: ast.Ref, scope: Scope, for_bond: bool):
+        """Resolve a reference to an element, port or instance."""
+        parts = list(r.parts)
+        name = r.head
+        cur = scope
+        while True:
+            while parts and not isinstance(parts[0], str) and name not in cur.members \
+                    and name not in cur.ports:
+                name += f"[{self.const_int(parts.pop(0), scope)}]"
+            if name in cur.members:
+                obj = cur.members[name]
+            elif name in cur.ports:
+                obj = cur.ports[name]
+            else:
+                cands = list(cur.members) + list(cur.ports)
+                if cur is scope:
+                    if name in scope.values:
+                        self.fail(f"'{name}' is a value, not an element", r.span)
+                    self.fail(f"undefined name '{name}'{_did_you_mean(name, cands)}", r.span)
+                if for_bond:
+                    self.fail(f"'{cur.label}' has no port '{name}' (ports: "
+                              f"{', '.join(cur.ports) or 'none'})", r.span)
+                self.fail(f"'{cur.label}' has no element or port '{name}'{_did_you_mean(name, cands)}",
+                          r.span)
+            if obj is POISON:
+                raise _Fail()
+            if not parts:
+                if for_bond and cur is not scope and not isinstance(obj, PortInfo):
+                    self.fail(f"'{name}' is inside '{cur.label}'; bond one of its ports "
+                              f"(ports: {', '.join(cur.ports) or 'none'})", r.span)
+                return obj
+            nxt = parts.pop(0)
+            if isinstance(obj, Scope) and isinstance(nxt, str):
+                cur, name = obj, nxt
+                continue
+            what = nxt if isinstance(nxt, str) else "[...]"
+            self.fail(f"'{name}' has no member '{what}'", r.span)
+
+    def st_Integrate(self, st: ast.Integrate, scope: Scope, args) -> None:
+        name = self.inst_name(st.name, scope)
+        path = scope.prefix + name
+        try:
+            v, d = self.eval(st.expr, scope)
+            v = self._to_sympy(v, st.expr.span)
+            init = sp.Integer(0)
+            if st.init is not None:
+                iv, idim = self.eval(st.init, scope)
+                init = self._to_sympy(iv, st.init.span)
+            if path in self.initial_override:
+                self.used_initial.add(path)
+                init = self.initial_override[path]
+            if isinstance(v, sp.MatrixBase) and v.shape == (1, 1):
+                v = v[0, 0]
+            if isinstance(v, sp.MatrixBase):
+                if 1 not in v.shape:
+                    self.fail("an integrator integrates a scalar or a vector, not a matrix", st.expr.span)
+                v = sp.Matrix(list(v))
+                ph = sp.Matrix([self._placeholder(f"int {path}[{k}]") for k in range(len(v))])
+                if isinstance(init, sp.MatrixBase):
+                    if len(init) != len(v):
+                        self.fail(f"dimension mismatch: initial value has {len(init)} entries, "
+                                  f"the integrand {len(v)}", st.init.span)
+                    init = list(init)
+            else:
+                ph = self._placeholder(f"int {path}")
+                if isinstance(init, sp.MatrixBase):
+                    self.fail("the initial value of a scalar integrator must be a scalar", st.init.span)
+            if path in self.integrators or path in self.elems:
+                self.fail(f"duplicate name '{name}'", st.name.span)
+            unit = st.unit.text if st.unit is not None else None
+            self.integrators[path] = (v, init, unit, st.span, ph)
+            self._declare_value(scope.values.maps[-2] if len(scope.values.maps) > 1 else scope.values,
+                                name, (ph, self._declared_dim(st.unit)), st.name.span, scope)
+        except _Fail:
+            scope.values.maps[0].setdefault(name, (POISON, None))
+            raise
+
+    def st_Output(self, st: ast.Output, scope: Scope, args) -> None:
+        name = self.inst_name(st.name, scope)
+        path = scope.prefix + name
+        v, d = self.eval(st.expr, scope)
+        v = self._to_sympy(v, st.expr.span)
+        if path in self.outputs:
+            self.fail(f"duplicate output '{name}'", st.name.span)
+        unit = st.unit.text if st.unit is not None else (si_unit_name(d) if isinstance(d, Dimension) else None)
+        if st.unit is not None and isinstance(d, Dimension) and d != Dimension(st.unit.dim):
+            self.fail(f"unit mismatch: output '{name}' is declared [{st.unit.text}] but the value "
+                      f"is in {_fmt_dim(d)}", st.expr.span)
+        self.outputs[path] = (v, unit, st.doc, st.span)
+        scope.outputs[name] = (v, d)
+
+    def st_For(self, st: ast.For, scope: Scope, args) -> None:
+        a = self.const_int(st.start, scope)
+        b = self.const_int(st.stop, scope)
+        if b - a + 1 > MAX_LOOP:
+            self.fail(f"loop of {b - a + 1} iterations (at most {MAX_LOOP})", st.span)
+        if st.var in scope.values or st.var in scope.members:
+            self.fail(f"loop variable '{st.var}' hides another name", st.span)
+        for i in range(a, b + 1):
+            saved = scope.values
+            scope.values = saved.new_child({st.var: (sp.Integer(i), _LIT)})
+            scope.loop_depth += 1
+            try:
+                self.exec_block(st.body, scope, args)
+            finally:
+                scope.values = saved
+                scope.loop_depth -= 1
+
+    def st_Component(self, st, scope, args) -> None:
+        self.fail("components cannot be nested; define them at the top of the file", st.span)
+
+    def st_Import(self, st, scope, args) -> None:  # pragma: no cover - grammar forbids
+        self.fail("'import' belongs at the top of the file", st.span)
+
+    # ----------------------------------------------------------- evaluation
+    def _placeholder(self, label: str) -> sp.Symbol:
+        self._counter += 1
+        return sp.Symbol(f"\u27ea{label}#{self._counter}\u27eb", real=True)
+
+    def _to_sympy(self, v, span):
+        if isinstance(v, DataNode):
+            return self._data_value(v, span)
+        if isinstance(v, _Poison):
+            raise _Fail()
+        if isinstance(v, (FElem, Scope, PortInfo)):
+            label = v.path if isinstance(v, FElem) else (v.label if isinstance(v, Scope) else v.name)
+            self.fail(f"'{label}' is an element, instance or port, not a value; "
+                      f"read its signals with effort(...), flow(...) or state(...)", span)
+        if isinstance(v, sp.MatrixBase):
+            return sp.Matrix(v)
+        if isinstance(v, sp.Basic):
+            return v
+        self.fail("not a numeric value", span)
+
+    def _data_value(self, node: DataNode, span):
+        obj = node.obj
+        try:
+            if isinstance(obj, bool):
+                return sp.Integer(int(obj))
+            if isinstance(obj, (int, float)):
+                if isinstance(obj, float) and not math.isfinite(obj):
+                    raise ValueError
+                return sp.Float(obj) if isinstance(obj, float) else sp.Integer(obj)
+            if isinstance(obj, list) and obj and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                      for x in obj):
+                return sp.Matrix([sp.Float(x) for x in obj])
+            if isinstance(obj, list) and obj and all(isinstance(r, list) and r for r in obj):
+                rows = [[sp.Float(x) for x in r] for r in obj]
+                if any(len(r) != len(rows[0]) for r in rows) or any(
+                        not isinstance(x, (int, float)) or isinstance(x, bool) for r in obj for x in r):
+                    raise ValueError
+                return sp.Matrix(rows)
+        except (ValueError, TypeError):
+            pass
+        kind = "a table" if isinstance(obj, dict) else ("a list" if isinstance(obj, list) else type(obj).__name__)
+        self.fail(f"'{node.label}' is {kind}, not a number, vector or matrix", span)
+
+    def const(self, e: ast.Expr, scope: Scope):
+        v, _ = self.eval(e, scope)
+        v = self._to_sympy(v, e.span)
+        if isinstance(v, sp.MatrixBase):
+            self.fail("expected a number, got a matrix", e.span)
+        v = v.xreplace(self.param_values)
+        if not v.is_number:
+            self.fail("expected a value known at compile time (it depends on signals)", e.span)
+        return v
+
+    def const_int(self, e: ast.Expr, scope: Scope) -> int:
+        v = self.const(e, scope)
+        return self._as_int(v, e.span)
+
+    def _as_int(self, v, span) -> int:
+        try:
+            f = complex(v)
+        except (TypeError, ValueError):
+            self.fail("expected an integer", span)
+        if f.imag != 0 or not math.isfinite(f.real) or f.real != round(f.real):
+            self.fail(f"expected an integer, got {v}", span)
+        return int(round(f.real))
+
+    def const_float(self, v, span, what: str) -> float:
+        v = self._to_sympy(v, span)
+        if isinstance(v, sp.MatrixBase):
+            self.fail(f"{what} must be a number", span)
+        v = v.xreplace(self.param_values)
+        try:
+            f = float(v)
+        except (TypeError, ValueError):
+            self.fail(f"{what} must be a number known at compile time", span)
+        if not math.isfinite(f):
+            self.fail(f"{what} is not finite", span)
+        return f
+
+    def eval(self, e: ast.Expr, scope: Scope):
+        """Evaluate an expression to ``(value, dimension)``."""
+        meth = getattr(self, "ev_" + type(e).__name__)
+        return meth(e, scope)
+
+    def ev_Number(self, e: ast.Number, scope):
+        if re.fullmatch(r"\d+", e.text):
+            return sp.Integer(int(e.text)), _LIT
+        if not math.isfinite(e.value):
+            self.fail("number out of range", e.span)
+        return sp.Float(e.value), _LIT
+
+    def ev_Quantity(self, e: ast.Quantity, scope):
+        if not math.isfinite(e.value):
+            self.fail("number out of range", e.span)
+        return sp.Float(e.value), Dimension(e.dim)
+
+    def ev_Name(self, e: ast.Name, scope: Scope):
+        n = e.name
+        if n in scope.values:
+            v = scope.values[n]
+            if v[0] is POISON:
+                raise _Fail()
+            return v
+        if n == "t":
+            return TIME, Dimension((0, 0, 1, 0, 0, 0, 0))
+        if n in CONSTANTS:
+            return CONSTANTS[n], _LIT
+        if n in scope.members:
+            m = scope.members[n]
+            if m is POISON:
+                raise _Fail()
+            return m, None
+        if n in scope.ports:
+            return scope.ports[n], None
+        if n in FUNCTIONS or n in SPECIAL:
+            self.fail(f"'{n}' is a function; call it as {n}(...)", e.span)
+        cands = list(scope.values) + list(scope.members) + list(CONSTANTS) + ["t"]
+        self.fail(f"undefined name '{n}'{_did_you_mean(n, cands)}", e.span)
+
+    def ev_Attr(self, e: ast.Attr, scope: Scope):
+        obj, d = self.eval(e.obj, scope)
+        if isinstance(obj, DataNode):
+            if isinstance(obj.obj, dict):
+                if e.attr not in obj.obj:
+                    keys = ", ".join(map(str, obj.obj)) or "none"
+                    self.fail(f"data '{obj.label}' has no field '{e.attr}' (fields: {keys})", e.span)
+                return DataNode(obj.obj[e.attr], f"{obj.label}.{e.attr}"), None
+            self.fail(f"'{obj.label}' is a list; index it with [i]", e.span)
+        if isinstance(obj, Scope):
+            if e.attr in obj.outputs:
+                return obj.outputs[e.attr]
+            if e.attr in obj.values.maps[0]:
+                v = obj.values.maps[0][e.attr]
+                if v[0] is POISON:
+                    raise _Fail()
+                return v
+            if e.attr in obj.members:
+                m = obj.members[e.attr]
+                if m is POISON:
+                    raise _Fail()
+                return m, None
+            if e.attr in obj.ports:
+                return obj.ports[e.attr], None
+            cands = list(obj.outputs) + list(obj.values.maps[0]) + list(obj.members) + list(obj.ports)
+            self.fail(f"'{obj.label}' has no member '{e.attr}'{_did_you_mean(e.attr, cands)}", e.span)
+        if isinstance(obj, sp.MatrixBase) and e.attr == "T":
+            return obj.T, d
+        if isinstance(obj, _Poison):
+            raise _Fail()
+        self.fail(f"'.{e.attr}' cannot be applied here", e.span)
+
+    def ev_Index(self, e: ast.Index, scope: Scope):
+        # name interpolation: link[i] names an element or instance
+        if isinstance(e.obj, ast.Name) and e.obj.name not in scope.values and len(e.indices) == 1:
+            name = f"{e.obj.name}[{self.const_int(e.indices[0], scope)}]"
+            for table in (scope.values, scope.members, scope.ports):
+                if name in table:
+                    v = table[name]
+                    if isinstance(table, dict) and table is not scope.values:
+                        if v is POISON:
+                            raise _Fail()
+                        return v, None
+                    if v[0] is POISON:
+                        raise _Fail()
+                    return v
+        if isinstance(e.obj, ast.Attr) and len(e.indices) == 1:
+            inner, _ = self.eval(e.obj.obj, scope)
+            if isinstance(inner, Scope):
+                name = f"{e.obj.attr}[{self.const_int(e.indices[0], scope)}]"
+                for table in (inner.outputs, inner.members, inner.ports):
+                    if name in table:
+                        v = table[name]
+                        return v if table is inner.outputs else (v, None)
+        obj, d = self.eval(e.obj, scope)
+        idx = [self.const_int(i, scope) for i in e.indices]
+        if isinstance(obj, DataNode):
+            o = obj.obj
+            if isinstance(o, list):
+                if len(idx) != 1:
+                    self.fail("a data list takes one index", e.span)
+                k = idx[0]
+                if not 1 <= k <= len(o):
+                    self.fail(f"index {k} out of range: '{obj.label}' has {len(o)} entries "
+                              f"(indices start at 1)", e.indices[0].span)
+                return DataNode(o[k - 1], f"{obj.label}[{k}]"), None
+            self.fail(f"'{obj.label}' is not a list", e.span)
+        v = self._to_sympy(obj, e.obj.span)
+        if not isinstance(v, sp.MatrixBase):
+            if isinstance(e.obj, ast.Name):
+                self.fail(f"undefined name '{e.obj.name}[{idx[0]}]'", e.span)
+            self.fail("only vectors and matrices can be indexed", e.span)
+        r, c = v.shape
+        if len(idx) == 1:
+            k = idx[0]
+            if c == 1 or r == 1:
+                n = len(v)
+                if not 1 <= k <= n:
+                    self.fail(f"index {k} out of range 1..{n}", e.indices[0].span)
+                return list(v)[k - 1], d
+            if not 1 <= k <= r:
+                self.fail(f"row {k} out of range 1..{r}", e.indices[0].span)
+            return v[k - 1, :].T, d
+        i, j = idx
+        if not (1 <= i <= r and 1 <= j <= c):
+            self.fail(f"index [{i}, {j}] out of range for a {r}x{c} matrix", e.span)
+        return v[i - 1, j - 1], d
+
+    def ev_Array(self, e: ast.Array, scope: Scope):
+        if not e.items:
+            self.fail("empty vector", e.span)
+        vals = []
+        dims = []
+        for it in e.items:
+            v, d = self.eval(it, scope)
+            vals.append(self._to_sympy(v, it.span))
+            dims.append(d)
+        d = dims[0] if all(x == dims[0] for x in dims) else None
+        if all(isinstance(v, sp.MatrixBase) for v in vals):
+            rows = []
+            for v, it in zip(vals, e.items):
+                if 1 not in v.shape:
+                    self.fail("matrix rows must be vectors", it.span)
+                rows.append(list(v))
+            if any(len(r) != len(rows[0]) for r in rows):
+                self.fail("matrix rows have different lengths", e.span)
+            return sp.Matrix(rows), d
+        if any(isinstance(v, sp.MatrixBase) for v in vals):
+            self.fail("mixing numbers and vectors in one vector", e.span)
+        return sp.Matrix(vals), d
+
+    def ev_UnaryOp(self, e: ast.UnaryOp, scope: Scope):
+        v, d = self.eval(e.operand, scope)
+        v = self._to_sympy(v, e.operand.span)
+        return -v, d
+
+    def ev_BinOp(self, e: ast.BinOp, scope: Scope):
+        a, da = self.eval(e.left, scope)
+        b, db = self.eval(e.right, scope)
+        a = self._to_sympy(a, e.left.span)
+        b = self._to_sympy(b, e.right.span)
+        op = e.op
+        try:
+            if op in "+-":
+                if isinstance(da, Dimension) and isinstance(db, Dimension) and da != db:
+                    self.fail(f"unit mismatch: cannot {'add' if op == '+' else 'subtract'} "
+                              f"{_fmt_dim(da)} and {_fmt_dim(db)}", e.span)
+                ma, mb = isinstance(a, sp.MatrixBase), isinstance(b, sp.MatrixBase)
+                if ma != mb:
+                    if ma and a.shape == (1, 1):
+                        a = a[0, 0]
+                    elif mb and b.shape == (1, 1):
+                        b = b[0, 0]
+                    else:
+                        self.fail(f"cannot {'add' if op == '+' else 'subtract'} a matrix and a number",
+                                  e.span)
+                elif ma and a.shape != b.shape:
+                    self.fail(f"shape mismatch: {a.shape[0]}x{a.shape[1]} {op} {b.shape[0]}x{b.shape[1]}",
+                              e.span)
+                d = da if isinstance(da, Dimension) else (db if isinstance(db, Dimension) else
+                                                           (_LIT if da == _LIT and db == _LIT else None))
+                return (a + b if op == "+" else a - b), d
+            if op in "*@":
+                ma, mb = isinstance(a, sp.MatrixBase), isinstance(b, sp.MatrixBase)
+                if ma and mb:
+                    if a.shape[1] != b.shape[0]:
+                        if a.shape == (1, 1) or b.shape == (1, 1):
+                            pass
+                        else:
+                            self.fail(f"shape mismatch: cannot multiply {a.shape[0]}x{a.shape[1]} by "
+                                      f"{b.shape[0]}x{b.shape[1]}", e.span)
+                    if a.shape == (1, 1) and a.shape[1] != b.shape[0]:
+                        a = a[0, 0]
+                    elif b.shape == (1, 1) and a.shape[1] != b.shape[0]:
+                        b = b[0, 0]
+                return a * b, _mul_dim(da, db, 1)
+            if op == "/":
+                if isinstance(b, sp.MatrixBase):
+                    if b.shape != (1, 1):
+                        self.fail("cannot divide by a matrix; use inv(M)", e.right.span)
+                    b = b[0, 0]
+                if b == 0:
+                    self.fail("division by zero", e.span)
+                return a / b, _mul_dim(da, db, -1)
+            if op == "^":
+                if isinstance(b, sp.MatrixBase):
+                    self.fail("the exponent must be a number", e.right.span)
+                bn = b.xreplace(self.param_values) if b.free_symbols else b
+                if bn.is_number:
+                    try:
+                        big = abs(complex(bn)) > MAX_EXPONENT
+                    except (TypeError, ValueError):
+                        big = True
+                    if big:
+                        self.fail(f"exponent too large (at most {MAX_EXPONENT})", e.right.span)
+                if isinstance(a, sp.MatrixBase):
+                    if a.shape[0] != a.shape[1]:
+                        self.fail("only square matrices can be raised to a power", e.left.span)
+                    k = self._as_int(b, e.right.span)
+                    if k < 0:
+                        a = _inv(a)
+                        k = -k
+                    return a ** k, None
+                if a == 0 and bn.is_number and complex(bn).real < 0:
+                    self.fail("division by zero", e.span)
+                d = None
+                if isinstance(da, Dimension):
+                    if bn.is_number and complex(bn).imag == 0 and float(complex(bn).real).is_integer():
+                        d = da ** int(complex(bn).real)
+                    elif not da.is_dimensionless:
+                        d = None
+                elif da == _LIT:
+                    d = _LIT
+                return a ** b, d
+        except _Fail:
+            raise
+        except (sp.ShapeError, sp.NonSquareMatrixError, TypeError, ValueError, ZeroDivisionError,
+                ArithmeticError, AttributeError, IndexError) as exc:
+            self.fail(f"cannot evaluate '{op}': {exc}", e.span)
+        self.fail(f"unknown operator '{op}'", e.span)
+
+    def ev_Call(self, e: ast.Call, scope: Scope):
+        f = e.func
+        if f in ("flow", "effort", "state"):
+            if len(e.args) != 1:
+                self.fail(f"{f}() takes one element, junction or port", e.span)
+            el = self._sensor_target(e.args[0], scope, f)
+            if f == "state" and el.kind not in ("C", "I"):
+                self.fail(f"state() needs a C or I element; '{el.path}' is {el.kind}", e.args[0].span)
+            for s in self.sensors:
+                if s.what == f and s.elem is el:
+                    return s.symbol, None
+            n = el.dim or 1
+            label = f"{f} {el.path}"
+            sym = self._placeholder(label) if n == 1 else sp.Matrix(
+                [self._placeholder(f"{label}[{k}]") for k in range(n)])
+            # the dimension of a junction may still be unknown: fixed up in build()
+            self.sensors.append(Sensor(f, el, e.span, sym))
+            return sym, None
+        if f == "len":
+            if len(e.args) != 1:
+                self.fail("len() takes one argument", e.span)
+            v, _ = self.eval(e.args[0], scope)
+            if isinstance(v, DataNode):
+                if isinstance(v.obj, (list, dict)):
+                    return sp.Integer(len(v.obj)), _LIT
+                self.fail(f"'{v.label}' has no length", e.span)
+            v = self._to_sympy(v, e.args[0].span)
+            if isinstance(v, sp.MatrixBase):
+                return sp.Integer(v.shape[0] if v.shape[1] != 1 or True else len(v)), _LIT
+            self.fail("len() needs a list, a vector or a matrix", e.span)
+        if f not in FUNCTIONS:
+            self.fail(f"unknown function '{f}'{_did_you_mean(f, list(FUNCTIONS) + list(SPECIAL))}", e.span)
+        fn, lo, hi, keep = FUNCTIONS[f]
+        if not lo <= len(e.args) <= hi:
+            want = str(lo) if lo == hi else f"{lo} to {hi}"
+            self.fail(f"{f}() takes {want} argument{'s' if hi != 1 else ''}, got {len(e.args)}", e.span)
+        vals, dims = [], []
+        for a in e.args:
+            v, d = self.eval(a, scope)
+            vals.append(self._to_sympy(v, a.span))
+            dims.append(d)
+        if f in ("sin", "cos", "tan", "exp", "log", "sinh", "cosh", "tanh", "rotx", "roty", "rotz"):
+            d = dims[0]
+            if isinstance(d, Dimension) and not d.is_dimensionless:
+                self.fail(f"unit mismatch: {f}() needs a dimensionless argument, got {_fmt_dim(d)}",
+                          e.args[0].span)
+        if f in ("eye", "zeros", "ones"):
+            vals = [self._as_int(v.xreplace(self.param_values), a.span) for v, a in zip(vals, e.args)]
+        try:
+            out = fn(*vals)
+        except _Fail:
+            raise
+        except (sp.ShapeError, sp.NonSquareMatrixError, TypeError, ValueError, ZeroDivisionError,
+                ArithmeticError, AttributeError, IndexError) as exc:
+            self.fail(f"{f}(): {exc}", e.span)
+        return out, (dims[0] if keep and dims else None)
+
+    def _sensor_target(self, a: ast.Expr, scope: Scope, f: str) -> FElem:
+        v, _ = self.eval(a, scope)
+        if isinstance(v, PortInfo):
+            return v.target
+        if isinstance(v, FElem):
+            return v
+        if isinstance(v, Scope):
+            self.fail(f"{f}() needs an element or a port; '{v.label}' is a component instance", a.span)
+        self.fail(f"{f}() needs an element, a junction or a port", a.span)
+
+    # -------------------------------------------------------------- finish
+    def infer_dims(self) -> None:
+        # assign two-port ports like Model does: a bond arriving uses port 1, leaving port 2
+        used: dict[int, set[int]] = {}
+        for b in self.bonds:
+            for el, role in ((b.tail, "tail"), (b.head, "head")):
+                if el.kind not in ("TF", "GY"):
+                    continue
+                u = used.setdefault(id(el), set())
+                want = 1 if role == "tail" else 0
+                port = want if want not in u else (1 - want)
+                if port in u:
+                    self.error(f"all ports of {el.kind} '{el.path}' are already connected", b.span)
+                    port = want
+                u.add(port)
+                if role == "tail":
+                    b.tail_port = port
+                else:
+                    b.head_port = port
+        for p in self.ports:
+            if p.target.kind in ("0", "1") and p.dim is not None and p.target.dim is None:
+                p.target.dim = p.dim
+
+        def end_dim(el: FElem, port: int) -> int | None:
+            if el.kind in ("TF", "GY"):
+                return el.dims[port]
+            return el.dim
+
+        changed = True
+        while changed:
+            changed = False
+            for b in self.bonds:
+                dt, dh = end_dim(b.tail, b.tail_port), end_dim(b.head, b.head_port)
+                if dt is None and dh is not None:
+                    b.tail.dim = dh
+                    changed = True
+                elif dh is None and dt is not None:
+                    b.head.dim = dt
+                    changed = True
+        for el in self.elems.values():
+            if el.dim is None:
+                el.dim = 1
+        for b in self.bonds:
+            dt, dh = end_dim(b.tail, b.tail_port), end_dim(b.head, b.head_port)
+            for info, d, el in ((b.tail_info, dt, b.tail), (b.head_info, dh, b.head)):
+                if info[1] is not None and info[1] != d:
+                    self.error(f"dimension mismatch: port '{info[2]}' has dimension {info[1]} "
+                               f"but '{el.path}' has dimension {d}", b.span)
+            if dt != dh:
+                self.error(f"dimension mismatch: '{b.tail_info[2]}' has dimension {dt}, "
+                           f"'{b.head_info[2]}' has dimension {dh}", b.span)
+        for p in self.ports:
+            if p.dim is not None and p.target.kind not in ("TF", "GY") and p.target.dim != p.dim:
+                self.error(f"dimension mismatch: port '{p.name}' is declared with dimension {p.dim} "
+                           f"but '{p.target.path}' has dimension {p.target.dim}", p.span)
+
+    def build(self, name: str, span: SourceSpan | None) -> Model:
+        model = Model(name, span=span)
+        for p in self.params.values():
+            model.parameter(p.path, p.value, p.unit, p.doc, span=p.span)
+        for path, (default, unit, doc, sp_) in self.inputs.items():
+            model.input(path, default, unit, doc, span=sp_)
+        kinds = {"Se": model.Se, "Sf": model.Sf}
+        for el in self.elems.values():
+            try:
+                kw = {"span": el.span}
+                if el.domain is not None:
+                    kw["domain"] = el.domain
+                if el.kind in ("0", "1"):
+                    el.model_el = model.add(el.kind, el.path, el.dim, **kw)
+                elif el.kind in ("Se", "Sf"):
+                    el.model_el = kinds[el.kind](el.path, el.value, el.dim, **kw)
+                elif el.kind == "C":
+                    el.model_el = model.C(el.path, el.value, el.dim, law=el.law, initial=el.init, **kw)
+                elif el.kind == "I":
+                    el.model_el = model.I(el.path, el.value, el.dim, law=el.law, initial=el.init, **kw)
+                elif el.kind == "R":
+                    el.model_el = model.R(el.path, el.value, el.dim, law=el.law,
+                                          inverse_law=el.inverse_law, **kw)
+                else:
+                    el.model_el = model.add(el.kind, el.path, el.dims[0], el.value, **kw)
+            except BondGraphError as e:
+                self.diags.extend(_respan(e, el.span))
+        for b in self.bonds:
+            if b.tail.model_el is None or b.head.model_el is None:
+                continue
+            try:
+                tail = b.tail.model_el
+                head = b.head.model_el
+                if tail.kind in ("TF", "GY"):
+                    tail = tail.ports[b.tail_port]
+                if head.kind in ("TF", "GY"):
+                    head = head.ports[b.head_port]
+                ef = b.effort_from.model_el if b.effort_from is not None else None
+                model.bond(tail, head, span=b.span, effort_from=ef, fixed=b.fixed)
+            except BondGraphError as e:
+                self.diags.extend(_respan(e, b.span))
+        # sensors
+        for s in self.sensors:
+            el = s.elem.model_el
+            if el is None:
+                continue
+            try:
+                if s.what == "state":
+                    val = model.state(el)
+                else:
+                    val = model.flow(el) if s.what == "flow" else model.effort(el)
+            except BondGraphError as e:
+                self.diags.extend(_respan(e, s.span))
+                continue
+            if isinstance(s.symbol, sp.MatrixBase):
+                vm = val if isinstance(val, sp.MatrixBase) else sp.Matrix([val])
+                if vm.shape != s.symbol.shape:
+                    self.error(f"{s.what}({s.elem.path}): dimension changed during elaboration", s.span)
+                    continue
+                for ph, v in zip(s.symbol, vm):
+                    self.placeholders[ph] = v
+            else:
+                if isinstance(val, sp.MatrixBase):
+                    self.error(f"{s.what}({s.elem.path}) is a vector of dimension {len(val)}; "
+                               f"write a type on the junction or index the signal", s.span)
+                    continue
+                self.placeholders[s.symbol] = val
+        # integrators (states first, their expressions once all placeholders are known)
+        for path, (expr, init, unit, sp_, ph) in self.integrators.items():
+            try:
+                syms = model.integrator(path, expr, initial=init, unit=unit, span=sp_)
+            except BondGraphError as e:
+                self.diags.extend(_respan(e, sp_))
+                continue
+            if isinstance(ph, sp.MatrixBase):
+                for a, b in zip(ph, syms):
+                    self.placeholders[a] = b
+            else:
+                self.placeholders[ph] = syms
+        sub = self.placeholders
+
+        def fix(x):
+            if isinstance(x, (sp.Basic, sp.MatrixBase)):
+                return x.xreplace(sub)
+            if isinstance(x, list):
+                return [fix(v) for v in x]
+            return x
+        for it in model.integrators.values():
+            it.expr = fix(it.expr)
+        for el in model.elements.values():
+            if el.value is not None:
+                el.value = fix(el.value)
+            el.initial = fix(el.initial)
+        for path, (expr, unit, doc, sp_) in self.outputs.items():
+            try:
+                model.output(path, fix(expr), unit=unit, doc=doc, span=sp_)
+            except BondGraphError as e:
+                self.diags.extend(_respan(e, sp_))
+        leftover = set()
+        for obj in [el.value for el in model.elements.values() if el.value is not None] + \
+                   [it.expr for it in model.integrators.values()] + [o.expr for o in model.outputs.values()]:
+            if isinstance(obj, (sp.Basic, sp.MatrixBase)):
+                leftover |= {s for s in obj.free_symbols if s.name.startswith("\u27ea")}
+        if leftover and not self.diags:
+            self.error("internal error: unresolved signals " + ", ".join(sorted(s.name for s in leftover)), span)
+        return model
+
+
+class _LawFn:
+    """A constitutive law built from a ``.bg`` expression; callable with q, p, f or e."""
+
+    def __init__(self, raw, checked, elab):
+        self.raw = raw
+        self.checked = checked
+        self.elab = elab
+        self.live = True  # during elaboration: let _Fail through
+
+    def __call__(self, x):
+        if self.live:
+            return self.raw(x)
+        return self.checked(x)
+
+
+def _mul_dim(da, db, sign: int):
+    if isinstance(da, Dimension) and isinstance(db, Dimension):
+        return da * db if sign > 0 else da / db
+    if isinstance(da, Dimension) and db == _LIT:
+        return da
+    if da == _LIT and isinstance(db, Dimension):
+        return db if sign > 0 else db ** -1
+    if da == _LIT and db == _LIT:
+        return _LIT
+    return None
+
+
+def _respan(e: BondGraphError, span: SourceSpan | None) -> list[Diagnostic]:
+    out = []
+    for d in e.diagnostics:
+        out.append(Diagnostic(d.message, d.span or span, d.severity, d.path))
+    return out
+
+
+def _did_you_mean(name: str, candidates) -> str:
+    cands = [c for c in candidates if isinstance(c, str)]
+    m = difflib.get_close_matches(name, cands, n=1, cutoff=0.6)
+    return f" (did you mean '{m[0]}'?)" if m else ""
+
+
+_QTY = re.compile(r"\s*([-+]?(\d+(\.\d*)?|\.\d+)([eE][-+]?\d+)?)\s*(\S*)\s*$")
+
+
+def _parse_quantity(text: str):
+    m = _QTY.match(text)
+    if not m:
+        raise ValueError(f"cannot read '{text}' as a number with an optional unit")
+    value = float(m.group(1))
+    unit = m.group(5)
+    if not unit:
+        return sp.Float(value), None
+    try:
+        u = parse_unit(unit)
+    except UnitError as err:
+        raise ValueError(err.message) from None
+    return sp.Float(value * u.factor), u.dim
+
+
+# ------------------------------------------------------------------ drivers
+def _choose_top(ctx: FileCtx, top: str | None, elab: Elaborator) -> ast.Component | None:
+    own = [c for c in ctx.module.items if isinstance(c, ast.Component)]
+    if top is not None:
+        if top in ctx.components:
+            return ctx.components[top][0]
+        names = ", ".join(ctx.components) or "none"
+        elab.error(f"no component or model named '{top}' (available: {names})", None)
+        return None
+    models = [c for c in own if c.is_model]
+    if len(models) == 1:
+        return models[0]
+    if len(models) > 1:
+        elab.error("the file has several models (" + ", ".join(m.name for m in models)
+                   + "); choose one with top=...", models[1].span)
+        return None
+    if own:
+        return own[-1]
+    elab.error("the file defines no model or component", ctx.module.span)
+    return None
+
+
+def elaborate(text: str, filename: str, path: Path | None = None, *, params: dict | None = None,
+              initial: dict | None = None, top: str | None = None) -> Model:
+    """Elaborate source text (of the file at ``path``, if any) into a :class:`Model`."""
+    elab = Elaborator(params, initial)
+    try:
+        ctx = elab.load_text(text, filename, path)
+        if elab.syntax:
+            raise BgSyntaxError(diagnostics=_dedupe(elab.syntax))
+        assert ctx is not None
+        comp = _choose_top(ctx, top, elab)
+        model = None
+        if comp is not None:
+            try:
+                elab.instantiate(comp, ctx, "", {}, comp.span)
+            except _Fail:
+                pass
+            for k in elab.params_override:
+                if k not in elab.used_params:
+                    elab.error(f"unknown parameter '{k}'{_did_you_mean(k, list(elab.params))}", None)
+            for k in elab.initial_override:
+                if k not in elab.used_initial:
+                    states = [n for n, e in elab.elems.items() if e.kind in ('C', 'I')] + list(elab.integrators)
+                    elab.error(f"unknown state '{k}'{_did_you_mean(k, states)}", None)
+            if not elab.diags:
+                elab.infer_dims()
+            if not elab.diags:
+                model = elab.build(comp.name, comp.span)
+    except RecursionError:
+        raise ElaborationError("model nested too deeply") from None
+    if elab.diags:
+        raise ElaborationError(diagnostics=_dedupe(elab.diags))
+    for el in elab.elems.values():
+        for fn in (el.law, el.inverse_law):
+            if isinstance(fn, _LawFn):
+                fn.live = False
+    return model
+
+
+def load_module(path: Path | str) -> ast.Module:
+    """Parse a ``.bg`` file (no elaboration)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except (OSError, UnicodeDecodeError) as e:
+        raise ElaborationError(f"cannot read '{p}': {e}") from None
+    return parse(text, str(p))
+
+
+def _dedupe(diags: list[Diagnostic]) -> list[Diagnostic]:
+    seen = set()
+    out = []
+    for d in diags:
+        key = (d.message, d.span.file if d.span else None, d.span.line if d.span else None,
+               d.span.column if d.span else None)
+        if key not in seen:
+            seen.add(key)
+            out.append(d)
+    return out
