@@ -50,6 +50,11 @@ def _fmt_number(v: Any) -> str:
     return str(n)
 
 
+def _s(expr) -> str:
+    """Short sympy text: ``1.0`` rather than ``1.00000000000000``."""
+    return sp.sstr(expr, full_prec=False)
+
+
 def _is_der(sym: sp.Symbol) -> bool:
     return sym.name.startswith("der(")
 
@@ -161,7 +166,7 @@ def equations_text(system) -> str:
         if s["type"] == "assign":
             lhs = _target_name(s["target"]).ljust(width)
             origin = f"    # {s['origin']}" if s["origin"] else ""
-            lines.append(f"  {lhs} = {s['expr']}{origin}")
+            lines.append(f"  {lhs} = {_s(s['expr'])}{origin}")
             continue
         kind = "linear" if s["linear"] else "nonlinear, solved by Newton"
         head = f"  algebraic loop of size {s['size']} ({kind})"
@@ -171,15 +176,15 @@ def equations_text(system) -> str:
         lines.append("    tears: " + ", ".join(v.name for v in s["tears"]))
         for a in s["inner"]:
             origin = f"    # {a['origin']}" if a["origin"] else ""
-            lines.append(f"    {a['target'].name} = {a['expr']}{origin}")
+            lines.append(f"    {a['target'].name} = {_s(a['expr'])}{origin}")
         for r in s["residuals"]:
-            lines.append(f"    0 = {r}")
+            lines.append(f"    0 = {_s(r)}")
         if s["origins"]:
             lines.append("    from: " + ", ".join(s["origins"]))
     lines.append("")
     lines.append(f"outputs ({len(system.outputs)}):")
     for name, expr, u in system.outputs:
-        lines.append(f"  {name}{unit(u)} = {expr}")
+        lines.append(f"  {name}{unit(u)} = {_s(expr)}")
     if not system.outputs:
         lines.append("  (none)")
     if system.notes:
