@@ -286,9 +286,14 @@ def parse_unit(unit: str) -> tuple[dict[str, int], float] | None:
         if found is None:
             return None
         power = int(m.group(2)) if m.group(2) else 1
+        if abs(power) > 64:
+            return None
         for k, e in enumerate(found[0]):
             exps[k] += sign * power * e
-        factor *= found[1] ** (sign * power)
+        try:
+            factor *= found[1] ** (sign * power)
+        except OverflowError:
+            return None
         pos = m.end()
         if pos == len(text):
             break
@@ -342,6 +347,12 @@ def check_description(description: FmuDescription) -> None:
     d = description
     if not d.model_name or not d.model_name.strip():
         err("the model name is empty")
+    elif not d.model_name.isprintable():
+        err(f"the model name {d.model_name!r} contains non-printable characters")
+    for label, text in (("description", d.description), ("GUID", d.guid),
+                        ("generation tool", d.generation_tool)):
+        if not isinstance(text, str) or not text.isprintable():
+            err(f"the {label} {text!r} contains non-printable characters")
     ident = d.identifier
     if not re.fullmatch(r"[A-Za-z_][A-Za-z0-9_]*", ident, flags=re.ASCII):
         err(f"model identifier '{ident}' is not a C identifier")
@@ -355,7 +366,7 @@ def check_description(description: FmuDescription) -> None:
         if not isinstance(name, str) or not name.strip() or name != name.strip():
             err(f"{kind} name {name!r} is empty or has surrounding blanks")
             continue
-        if any(ch in name for ch in "\"<>&\n\t"):
+        if not name.isprintable() or any(ch in name for ch in "\"<>&"):
             err(f"{kind} name {name!r} contains a character not allowed in a variable name", name)
         if name in reserved:
             err(f"{kind} name '{name}' is reserved for the solver settings", name)
