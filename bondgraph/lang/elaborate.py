@@ -527,8 +527,9 @@ class Elaborator:
         ddim = Dimension(unit.dim)
         if isinstance(dim, Dimension):
             if dim != ddim:
-                self.fail(f"unit mismatch: {what} '{name}' is declared [{unit.text}] "
-                          f"({_fmt_dim(ddim)}) but its value is in {_fmt_dim(dim)}", span)
+                si = "" if _fmt_dim(ddim) == unit.text else f" ({_fmt_dim(ddim)})"
+                self.fail(f"unit mismatch: {what} '{name}' is declared [{unit.text}]{si} "
+                          f"but its value is in {_fmt_dim(dim)}", span)
             return val, ddim
         if unit.factor != 1.0:
             val = val * sp.Float(unit.factor) if not isinstance(val, DataNode) else val
@@ -570,6 +571,14 @@ class Elaborator:
                         self.fail(f"unit mismatch: parameter '{path}' is declared [{st.unit.text}] but "
                                   f"the override is in {_fmt_dim(dim)}", st.span)
                     dim = Dimension(st.unit.dim)
+                elif isinstance(dim, Dimension):
+                    try:
+                        _, ddim = self.eval(st.default, scope)
+                    except _Fail:
+                        ddim = None
+                    if isinstance(ddim, Dimension) and ddim != dim:
+                        self.fail(f"unit mismatch: parameter '{path}' is in {_fmt_dim(ddim)} but "
+                                  f"the override is in {_fmt_dim(dim)}", st.span)
             else:
                 if bound is not None:
                     arg, val, dim = bound
@@ -807,7 +816,7 @@ class Elaborator:
         for eq in st.law:
             if eq.var not in forms:
                 want = " or ".join(f"{k} = <expression of {v}>" for k, v in forms.items())
-                self.fail(f"a {el.kind} law is written {{ {want} }}", eq.span)
+                self.fail(f"{'an' if el.kind in 'IR' else 'a'} {el.kind} law is written {{ {want} }}", eq.span)
             if eq.var in seen:
                 self.fail(f"'{eq.var}' is given twice in the law", eq.span)
             seen.add(eq.var)
@@ -1149,7 +1158,7 @@ class Elaborator:
                 raise _Fail()
             return v
         if n == "t":
-            return TIME, Dimension((0, 0, 1, 0, 0, 0, 0))
+            return TIME, None  # untracked: sin(t), exp(-t/tau) are common
         if n in CONSTANTS:
             return CONSTANTS[n], _LIT
         if n in scope.members:
@@ -1222,15 +1231,14 @@ class Elaborator:
         idx = [self.const_int(i, scope) for i in e.indices]
         if isinstance(obj, DataNode):
             o = obj.obj
-            if isinstance(o, list):
-                if len(idx) != 1:
-                    self.fail("a data list takes one index", e.span)
+            if isinstance(o, list) and len(idx) == 1:
                 k = idx[0]
                 if not 1 <= k <= len(o):
                     self.fail(f"index {k} out of range: '{obj.label}' has {len(o)} entries "
                               f"(indices start at 1)", e.indices[0].span)
                 return DataNode(o[k - 1], f"{obj.label}[{k}]"), None
-            self.fail(f"'{obj.label}' is not a list", e.span)
+            if not isinstance(o, list):
+                self.fail(f"'{obj.label}' is not a list", e.span)
         v = self._to_sympy(obj, e.obj.span)
         if not isinstance(v, sp.MatrixBase):
             if isinstance(e.obj, ast.Name):

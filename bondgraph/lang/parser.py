@@ -126,10 +126,6 @@ TYPICAL_MISTAKES: list[Mistake] = [
             and re.search(r"(->\|?|\|->)\s*$", c.before) is not None,
             lambda c: "a bond needs an element after the arrow",
             ("model M {\n  a ->\n}",)),
-    Mistake("reserved-word",
-            lambda c: c.token_text in RESERVED and _exp(c, "NAME"),
-            lambda c: f"'{c.token_text}' is a reserved word and cannot be used as a name",
-            ("model M {\n  R in = 1\n}",)),
     Mistake("range",
             lambda c: re.match(r"\s*for\b", c.line_text) is not None and ".." not in c.line_text
             and " in " in c.before,
