@@ -282,6 +282,83 @@ def _assignments(items: Sequence[str] | None, option: str) -> list[tuple[str, st
     return out
 
 
+def _param_overrides(items: Sequence[tuple[str, str]]) -> dict:
+    """``--param`` values for :func:`bondgraph.lang.load_model`.
+
+    Plain numbers become floats (SI); a number with a unit (``1.5Ohm``,
+    ``0.3 mH``) is handed to the language as text, which converts it to SI and
+    checks it against the parameter's declared unit; ``[1, 2]`` is a vector;
+    anything else must be a constant expression (``2*pi``).
+    """
+    import re
+
+    out: dict = {}
+    for name, value in items:
+        v = value.strip()
+        try:
+            out[name] = float(v)
+            continue
+        except ValueError:
+            pass
+        if re.fullmatch(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?\s*[A-Za-zΩµμ°][\w*/^°Ωµμ-]*", v):
+            out[name] = v
+        elif v.startswith("["):
+            import ast as pyast
+
+            try:
+                vec = pyast.literal_eval(v)
+            except (ValueError, SyntaxError):
+                raise CliError(f"--param {name}: cannot read '{v}' as a vector of numbers", EXIT_USAGE) from None
+            out[name] = vec
+        else:
+            out[name] = parse_quantity(v, f"--param {name}")
+    return out
+
+
+def _check_param_units(model, params: dict) -> None:
+    """A ``--param`` given with a unit must match the dimension of the parameter's value."""
+    import re
+
+    try:
+        from .lang.units import UnitError, parse_unit
+    except ImportError:  # pragma: no cover
+        return
+    for name, value in params.items():
+        if not isinstance(value, str) or name not in model.parameters:
+            continue
+        declared = model.parameters[name].unit
+        m = re.fullmatch(r"[+-]?(?:\d+(?:\.\d*)?|\.\d+)(?:[eE][+-]?\d+)?\s*(\S+)", value.strip())
+        if not declared or not m:
+            continue
+        try:
+            given, want = parse_unit(m.group(1)), parse_unit(declared)
+        except UnitError:
+            continue
+        if given.dim != want.dim:
+            raise CliError(f"--param {name}={value}: '{m.group(1)}' is in {given.dim}, but '{name}' "
+                           f"is in {want.dim}", EXIT_USAGE)
+
+
+def _initial_overrides(items: Sequence[tuple[str, str]], system) -> dict:
+    """``--initial`` values by state name; an element name (``Cc``) stands for its one state (``Cc.q``)."""
+    out: dict = {}
+    names = system.state_names
+    for name, value in items:
+        target = name
+        if name not in names:
+            owned = [s.name for s in system.states if s.element == name]
+            if len(owned) == 1:
+                target = owned[0]
+            elif owned:
+                raise CliError(f"--initial {name}: '{name}' has {len(owned)} states; "
+                               f"set them one by one ({', '.join(owned)})", EXIT_USAGE)
+            else:
+                raise CliError(f"--initial {name}: unknown state (states: {', '.join(names) or 'none'})",
+                               EXIT_USAGE)
+        out[target] = parse_quantity(value, f"--initial {name}")
+    return out
+
+
 # ----------------------------------------------------------------- pipeline
 def _model_path(path: str) -> Path:
     p = Path(path)
@@ -294,8 +371,9 @@ def _model_path(path: str) -> Path:
     return p
 
 
-def _load(path: str, progress: Progress, params: dict | None = None, initial: dict | None = None):
-    """Parse and elaborate ``path`` into a Model."""
+def _load(path: str, progress: Progress, params: dict | None = None, initial: dict | None = None,
+          top: str | None = None):
+    """Parse and elaborate ``path`` into a Model (parameter overrides applied by the language)."""
     p = _model_path(path)
     with progress.step(f"loading {p.name}"):
         try:
@@ -307,6 +385,8 @@ def _load(path: str, progress: Progress, params: dict | None = None, initial: di
             kwargs["params"] = params
         if initial:
             kwargs["initial"] = initial
+        if top:
+            kwargs["top"] = top
         return load_model(str(p), **kwargs)
 
 
@@ -343,7 +423,7 @@ def _output_path(path: str, model_file: str, option: str, suffixes: Sequence[str
 def cmd_check(args, progress: Progress) -> int:
     from .report import summary
 
-    model = _load(args.file, progress)
+    model = _load(args.file, progress, top=args.top)
     system = _compile(model, progress)
     s = summary(system)
     out = sys.stdout
@@ -377,7 +457,7 @@ def cmd_check(args, progress: Progress) -> int:
 def cmd_equations(args, progress: Progress) -> int:
     if args.output:
         out_path = _output_path(args.output, args.file, "-o")
-    model = _load(args.file, progress)
+    model = _load(args.file, progress, top=args.top)
     system = _compile(model, progress)
     from . import report
 
@@ -451,23 +531,11 @@ def cmd_simulate(args, progress: Progress) -> int:
     inputs_raw = _assignments(args.input, "--input")
     initial_raw = _assignments(args.initial, "--initial")
 
-    model = _load(args.file, progress)
+    params = _param_overrides(params_raw)
+    model = _load(args.file, progress, params=params, top=args.top)
+    _check_param_units(model, params)
     system = _compile(model, progress)
-
-    # parameters, with units checked against the declaration
-    declared = {n: u for n, _s, _v, u in system.parameters}
-    params = {}
-    for name, value in params_raw:
-        if name not in declared:
-            raise CliError(f"--param {name}: unknown parameter (parameters: "
-                           f"{', '.join(system.parameter_names) or 'none'})", EXIT_USAGE)
-        params[name] = parse_quantity(value, f"--param {name}", declared[name])
-    initial = {}
-    for name, value in initial_raw:
-        if name not in system.state_names:
-            raise CliError(f"--initial {name}: unknown state (states: {', '.join(system.state_names) or 'none'})",
-                           EXIT_USAGE)
-        initial[name] = parse_quantity(value, f"--initial {name}")
+    initial = _initial_overrides(initial_raw, system)
     inputs: dict = {}
     if args.inputs:
         inputs.update(_read_inputs_csv(args.inputs, system.input_names))
@@ -502,7 +570,7 @@ def cmd_simulate(args, progress: Progress) -> int:
             progress.transient(f"simulating t={t:.4g}/{args.stop:g} s")
 
     try:
-        result = simulate(system, args.stop, step=args.step, inputs=inputs, params=params, initial=initial,
+        result = simulate(system, args.stop, step=args.step, inputs=inputs, initial=initial,
                           options=opts, backend=backend, progress=None if progress.quiet else on_time)
     except (ValueError, TypeError) as e:
         from .errors import BondGraphError
@@ -541,7 +609,7 @@ def cmd_draw(args, progress: Progress) -> int:
     from .draw import DRAW_FORMATS
 
     out = _output_path(args.output, args.file, "-o", DRAW_FORMATS)
-    model = _load(args.file, progress)
+    model = _load(args.file, progress, top=args.top)
     with progress.step("drawing"):
         from .draw import draw
 
@@ -574,19 +642,13 @@ def cmd_export_fmu(args, progress: Progress) -> int:
     build_fmu = _fmu_builder()
     if build_fmu is None:
         raise CliError("export-fmu is not available yet in this version of bondgraph", EXIT_USAGE)
-    params_raw = _assignments(args.param, "--param")
-    model = _load(args.file, progress)
+    params = _param_overrides(_assignments(args.param, "--param"))
+    model = _load(args.file, progress, params=params, top=args.top)
+    _check_param_units(model, params)
     system = _compile(model, progress)
-    declared = {n: u for n, _s, _v, u in system.parameters}
-    params = {}
-    for name, value in params_raw:
-        if name not in declared:
-            raise CliError(f"--param {name}: unknown parameter (parameters: "
-                           f"{', '.join(system.parameter_names) or 'none'})", EXIT_USAGE)
-        params[name] = parse_quantity(value, f"--param {name}", declared[name])
     fmi_types = {"me": ["ModelExchange"], "cs": ["CoSimulation"], "both": ["ModelExchange", "CoSimulation"]}
     with progress.step("building the FMU"):
-        _call_build_fmu(build_fmu, system, out, fmi_types[args.fmi_type], params,
+        _call_build_fmu(build_fmu, system, out, fmi_types[args.fmi_type], {},
                         None if progress.quiet else progress.note)
     progress.note(f"wrote {out}")
     return EXIT_OK
@@ -650,6 +712,8 @@ def build_parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=help_, description=_wrap(description), epilog=EPILOG,
                            formatter_class=_Formatter, parents=[common])
         p.add_argument("file", metavar="FILE", help="the .bg model file")
+        p.add_argument("--top", metavar="NAME",
+                       help="the model or component to use when FILE defines several models")
         return p
 
     p = add("check", "parse a model, assign causality and derive its equations; report problems",
@@ -679,14 +743,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--stop", type=float, required=True, metavar="T", help="stop time [s]")
     p.add_argument("--step", type=float, metavar="DT", help="output interval [s] (default: stop/500)")
     p.add_argument("--param", action="append", metavar="NAME=VALUE",
-                   help="override a parameter; the value may carry a unit (Ra=1.5Ohm, L=0.3mH); repeatable")
+                   help="override a parameter by name (Ra, motor.Ra); plain numbers are SI, or give a unit "
+                        "(Ra=1.5Ohm, L=0.3mH), checked against the declared one; repeatable")
     p.add_argument("--input", action="append", metavar="NAME=EXPR",
                    help="an input as an expression in t: U='12*(t>0.1)', U='5*sin(2*pi*t)'; "
                         "comparisons are steps (1 or 0); repeatable")
     p.add_argument("--inputs", metavar="FILE.csv",
                    help="input table: a 'time' column and one column per input (linear interpolation)")
     p.add_argument("--initial", action="append", metavar="NAME=VALUE",
-                   help="override the initial value of a state (e.g. C1.q=1e-3); repeatable")
+                   help="override the initial value of a state, by state name (Cc.q=1e-6) or by "
+                        "element (Cc=1e-6); repeatable")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write the results as CSV (overwritten)")
     p.add_argument("--plot", metavar="OUT.png", help="plot the outputs (or states) to a .png, .svg or .pdf file")
     p.add_argument("--solver", metavar="NAME",
