@@ -903,3 +903,40 @@ def test_random_descriptions_raise_only_export_errors(names, units, start):
     ET.fromstring(xml)  # well-formed
     for u in units:
         parse_unit(u)
+
+
+def test_reset_debug_logging_and_interface_checks(osc_fmu, workdir, tmp_path):
+    slave, messages, md = open_fmu(osc_fmu, tmp_path, "cs")
+    try:
+        slave.setDebugLogging(True, ["logCalls"])
+        initialized(slave)
+        slave.doStep(0.0, 0.5)
+        assert any(cat == "logCalls" for _, cat, _ in messages)
+        with pytest.raises(FMICallException):
+            slave.setDebugLogging(True, ["noSuchCategory"])
+        slave.reset()
+        vr_q = vr_of(md, "spring.q")
+        assert slave.getReal([vr_q]) == [1.0]
+        initialized(slave)
+        slave.doStep(0.0, 0.5)
+        q, _ = oscillator_exact(0.5)
+        assert abs(slave.getReal([vr_q])[0] - q) < 1e-6
+        # doStep past the stop time of fmi2SetupExperiment is refused
+        slave.reset()
+        initialized(slave, stop=1.0)
+        with pytest.raises(FMICallException):
+            slave.doStep(0.0, 1.5)
+    finally:
+        slave.terminate()
+        slave.freeInstance()
+    me_only = build_fmu(source("oscillator.c"), oscillator_description(),
+                        workdir / "osc_me_only.fmu", fmi_type="me")
+    md = read_model_description(str(me_only))
+    unzip = extract(str(me_only), unzipdir=str(tmp_path / "me_only"))
+    slave = FMU2Slave(guid=md.guid, unzipDirectory=unzip,
+                      modelIdentifier=md.modelExchange.modelIdentifier, instanceName="x")
+    cb, messages = capturing_callbacks()
+    with pytest.raises(Exception):
+        slave.instantiate(callbacks=cb)
+    assert any("does not support Co-Simulation" in text for _, _, text in messages)
+    slave.freeLibrary()

@@ -376,6 +376,13 @@ def check_description(description: FmuDescription) -> None:
             seen[name] = kind
     for kind, vs in groups:
         for v in vs:
+            texts = [("unit", v.unit), ("description", v.description)]
+            if kind == "state":
+                texts.append(("derivative unit", v.derivative_unit or ""))
+            for label, text in texts:
+                if not isinstance(text, str) or not text.isprintable():
+                    err(f"{kind} '{v.name}': {label} {text!r} contains non-printable "
+                        "characters", v.name)
             start = getattr(v, "start", 0.0)
             if not _finite(start):
                 err(f"{kind} '{v.name}' has a non-finite start value {start!r}", v.name)
