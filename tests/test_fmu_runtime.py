@@ -289,6 +289,20 @@ def test_guid_in_xml_equals_the_compiled_guid(osc_fmu, tmp_path):
     lib = ctypes.CDLL(str(tmp_path / "oscillator.so"))
     compiled = ctypes.string_at(ctypes.addressof(ctypes.c_char.in_dll(lib, "bg_fmu_guid")))
     assert compiled.decode() == md.guid
+    # every function of FMI 2.0 (common, Model Exchange, Co-Simulation) is exported
+    for name in FMI2_FUNCTIONS.split():
+        assert hasattr(lib, "fmi2" + name), name
+
+
+FMI2_FUNCTIONS = '''GetTypesPlatform GetVersion SetDebugLogging Instantiate FreeInstance
+    SetupExperiment EnterInitializationMode ExitInitializationMode Terminate Reset
+    GetReal GetInteger GetBoolean GetString SetReal SetInteger SetBoolean SetString
+    GetFMUstate SetFMUstate FreeFMUstate SerializedFMUstateSize SerializeFMUstate
+    DeSerializeFMUstate GetDirectionalDerivative EnterEventMode NewDiscreteStates
+    EnterContinuousTimeMode CompletedIntegratorStep SetTime SetContinuousStates GetDerivatives
+    GetEventIndicators GetContinuousStates GetNominalsOfContinuousStates
+    SetRealInputDerivatives GetRealOutputDerivatives DoStep CancelStep GetStatus GetRealStatus
+    GetIntegerStatus GetBooleanStatus GetStringStatus'''
 
 
 def test_sources_are_complete_without_fmi_headers(osc_fmu):
