@@ -619,11 +619,13 @@ def cmd_draw(args, progress: Progress) -> int:
 
 
 def _fmu_builder():
-    """The exporter from an EquationSystem to an FMU, or None while there is none.
+    """An exporter from an EquationSystem to an FMU.
 
-    ``bondgraph.export.fmu.build_fmu`` packages generated C with a
-    description; the CLI needs the step before it, from an equation system
-    (``export_fmu(system, out_path, ...)``).
+    Prefers ``bondgraph.export.export_fmu`` when the export package offers
+    one; otherwise wires :func:`bondgraph.codegen.c.generate_c` and an
+    :class:`~bondgraph.export.FmuDescription` built from the system into
+    :func:`bondgraph.export.build_fmu` (:func:`_export_fmu`).  None when the
+    export package is missing.
     """
     import importlib.util
 
@@ -632,50 +634,76 @@ def _fmu_builder():
             return None
     except (ImportError, ValueError):
         return None
-    from .export import fmu
+    from . import export
 
-    return getattr(fmu, "export_fmu", None)
+    return getattr(export, "export_fmu", None) or _export_fmu
+
+
+def fmu_description(system):
+    """An :class:`~bondgraph.export.FmuDescription` of ``system`` (names and order as in the model C)."""
+    from .export import FmuDescription, FmuInput, FmuOutput, FmuParameter, FmuState
+    from .export.description import parse_unit as fmu_unit
+
+    def unit(u):
+        return u if u and fmu_unit(u) is not None else ""
+
+    x0 = system.initial_state()
+    states = [FmuState(s.name, unit(s.unit), float(x0[k]), f"{s.kind} of {s.element}" if s.element else s.kind)
+              for k, s in enumerate(system.states)]
+    return FmuDescription(
+        model_name=system.name,
+        states=states,
+        inputs=[FmuInput(n, unit(u), float(d)) for n, _s, d, u in system.inputs],
+        outputs=[FmuOutput(n, unit(u)) for n, _e, u in system.outputs],
+        parameters=[FmuParameter(n, unit(u), float(v)) for n, _s, v, u in system.parameters],
+        has_mass_matrix=bool(system.has_mass_matrix),
+        description=f"bond-graph model {system.name}",
+    )
+
+
+def _export_fmu(system, out_path, fmi_types=("ModelExchange", "CoSimulation"), progress=None):
+    """Generate the model C of ``system`` and package it with :func:`bondgraph.export.build_fmu`."""
+    from .codegen.c import generate_c
+    from .export import build_fmu
+
+    desc = fmu_description(system)
+    source = generate_c(system, model_id=desc.identifier)
+    fmi_type = "both" if len(fmi_types) == 2 else fmi_types[0]
+    return build_fmu(source, desc, out_path, fmi_type=fmi_type, overwrite=True, progress=progress)
 
 
 def cmd_export_fmu(args, progress: Progress) -> int:
     out = _output_path(args.output, args.file, "-o", (".fmu",))
-    build_fmu = _fmu_builder()
-    if build_fmu is None:
-        raise CliError("export-fmu is not available yet in this version of bondgraph", EXIT_USAGE)
+    exporter = _fmu_builder()
+    if exporter is None:
+        raise CliError("export-fmu is not available in this installation (no bondgraph.export)", EXIT_USAGE)
     params = _param_overrides(_assignments(args.param, "--param"))
     model = _load(args.file, progress, params=params, top=args.top)
     _check_param_units(model, params)
     system = _compile(model, progress)
     fmi_types = {"me": ["ModelExchange"], "cs": ["CoSimulation"], "both": ["ModelExchange", "CoSimulation"]}
     with progress.step("building the FMU"):
-        _call_build_fmu(build_fmu, system, out, fmi_types[args.fmi_type], {},
-                        None if progress.quiet else progress.note)
+        _call_exporter(exporter, system, out, fmi_types[args.fmi_type],
+                       None if progress.quiet else progress.note)
     progress.note(f"wrote {out}")
     return EXIT_OK
 
 
-def _call_build_fmu(build_fmu, system, out, fmi_types, params, note):
+def _call_exporter(exporter, system, out, fmi_types, note):
+    """Call ``exporter(system, out, ...)`` with the keyword arguments it accepts."""
     import inspect
 
-    sig = inspect.signature(build_fmu)
+    names = inspect.signature(exporter).parameters
     kw = {}
-    names = sig.parameters
     if "fmi_types" in names:
         kw["fmi_types"] = fmi_types
     elif "fmi_type" in names:
-        kw["fmi_type"] = fmi_types
-    if params:
-        if "params" in names:
-            kw["params"] = params
-        elif "parameters" in names:
-            kw["parameters"] = params
-        else:
-            raise CliError("this FMU exporter cannot override parameters", EXIT_USAGE)
-    if "progress" in names and note is not None:
-        kw["progress"] = note
+        kw["fmi_type"] = "both" if len(fmi_types) == 2 else fmi_types[0]
     if "overwrite" in names:
         kw["overwrite"] = True  # documented: outputs are overwritten
-    return build_fmu(system, str(out), **kw)
+    if "progress" in names and note is not None:
+        kw["progress"] = note
+    return exporter(system, str(out), **kw)
 
 
 # ------------------------------------------------------------------- parser
@@ -793,49 +821,67 @@ def _version() -> str:
 
 
 # --------------------------------------------------------------------- main
-def main(argv: Sequence[str] | None = None) -> int:
-    """Run the command line; returns the exit code (see :data:`EXIT_CODES`)."""
+def _dispatch(argv: Sequence[str] | None, holder: list) -> int:
     parser = build_parser()
     try:
         args = parser.parse_args(argv)
-    except SystemExit as e:  # --help, --version, usage errors
-        return int(e.code or 0) if not isinstance(e.code, str) else EXIT_USAGE
+    except SystemExit as e:  # --help, --version, usage errors (already printed)
+        return e.code if isinstance(e.code, int) else (EXIT_OK if e.code is None else EXIT_USAGE)
     if not getattr(args, "command", None):
         parser.print_help(sys.stderr)
         return EXIT_USAGE
     progress = Progress(quiet=bool(getattr(args, "quiet", False)))
+    holder.append(progress)
+    return args.func(args, progress)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run the command line; returns the exit code (see :data:`EXIT_CODES`).
+
+    Every :class:`~bondgraph.errors.BondGraphError` is printed as rendered
+    (``file:line:col: error: ...``) with exit 1; unexpected exceptions print
+    "internal error" and exit 70, unless ``BONDGRAPH_DEBUG=1`` (re-raised).
+    """
     debug = os.environ.get("BONDGRAPH_DEBUG", "") not in ("", "0")
+    holder: list = []
+
+    def finish():
+        if holder:
+            holder[0].finish()
+
     from .errors import BondGraphError
 
     try:
-        return args.func(args, progress)
+        return _dispatch(argv, holder)
     except BondGraphError as err:
-        progress.finish()
+        finish()
         print(str(err), file=sys.stderr)
         if debug:
             raise
         return EXIT_ERROR
     except CliError as err:
-        progress.finish()
+        finish()
         print(f"bondgraph: error: {err}", file=sys.stderr)
         return err.code
     except OSError as err:  # files we were asked to read or write
-        progress.finish()
+        if isinstance(err, BrokenPipeError):  # e.g. `bondgraph equations m.bg | head`
+            try:
+                sys.stdout = open(os.devnull, "w")
+            except OSError:
+                pass
+            return EXIT_OK
+        finish()
+        if debug:
+            raise
         where = f"{err.filename}: " if getattr(err, "filename", None) else ""
         print(f"bondgraph: error: {where}{err.strerror or err}", file=sys.stderr)
         return EXIT_ERROR
     except KeyboardInterrupt:
-        progress.finish()
+        finish()
         print("bondgraph: interrupted", file=sys.stderr)
         return EXIT_INTERRUPTED
-    except BrokenPipeError:
-        try:
-            sys.stdout = open(os.devnull, "w")
-        except OSError:
-            pass
-        return EXIT_OK
     except Exception as err:  # noqa: BLE001 - last line of defence: never a traceback
-        progress.finish()
+        finish()
         if debug:
             raise
         print(f"bondgraph: internal error: {type(err).__name__}: {err}\n"

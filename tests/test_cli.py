@@ -313,17 +313,20 @@ def test_export_fmu_refuses_wrong_suffix(tmp_path):
     no_traceback(p)
 
 
-def test_export_fmu(tmp_path):
-    out = tmp_path / "rc.fmu"
-    p = run("export-fmu", RC, "-o", out, "--fmi-type", "cs")
-    no_traceback(p)
-    if p.returncode == 2 and "not available yet" in p.stderr:
-        pytest.skip("FMU export from an equation system is not wired yet")
-    assert p.returncode == 0, p.stderr
-    import zipfile
+@pytest.mark.skipif(__import__("shutil").which("gcc") is None, reason="needs gcc")
+def test_export_fmu_validates_and_matches_analytic(tmp_path):
+    fmpy = pytest.importorskip("fmpy")
+    from fmpy.validation import validate_fmu
 
-    with zipfile.ZipFile(out) as z:
-        assert "modelDescription.xml" in z.namelist()
+    out = tmp_path / "rc.fmu"
+    p = run("export-fmu", RC, "-o", out, "--fmi-type", "cs", "--param", "R=2kOhm")
+    no_traceback(p)
+    assert p.returncode == 0, p.stderr
+    assert validate_fmu(str(out)) == []
+    res = fmpy.simulate_fmu(str(out), stop_time=3.0, start_values={"U": 12.0}, output=["v_C"],
+                            fmi_type="CoSimulation", output_interval=0.01)
+    expected = 12.0 * (1 - np.exp(-res["time"] / (2000.0 * C_F)))
+    assert np.max(np.abs(res["v_C"] - expected)) < 1e-4
 
 
 # ------------------------------------------------------------- internals
