@@ -706,6 +706,45 @@ def _call_exporter(exporter, system, out, fmi_types, note):
     return exporter(system, str(out), **kw)
 
 
+def _bundled_robot(name: str) -> Path:
+    """A model shipped in ``bondgraph.robots`` (installed) or ``robots/`` (source tree)."""
+    try:
+        from importlib.resources import files
+
+        cand = Path(str(files("bondgraph.robots") / name))
+        if cand.is_file():
+            return cand
+    except (ImportError, ModuleNotFoundError, TypeError):
+        pass
+    return Path(__file__).resolve().parent.parent / "robots" / name
+
+
+def cmd_crosscheck(args, progress: Progress) -> int:
+    path = args.file or str(_bundled_robot("finger.bg"))
+    if not Path(path).exists():
+        raise CliError(f"{path}: no such file (give the chain model as FILE)")
+    model = _load(path, progress, top=args.top)
+    system = _compile(model, progress)
+    flow_system = None
+    if args.flow:
+        flow_system = _compile(_load(args.flow, progress), progress)
+    from .crosscheck import crosscheck_chain
+    from .reference import finger_model
+
+    with progress.step("loading the Lagrange reference"):
+        ref = finger_model(args.reference)
+    efforts = [e.strip() for e in (args.efforts or "").split(",") if e.strip()]
+    if flow_system is not None and not efforts:
+        raise CliError("--flow needs --efforts NAME,NAME,... (the joint effort signals to compare)", EXIT_USAGE)
+    rep = crosscheck_chain(system, ref, system_flow=flow_system, effort_names=efforts, n_points=args.points,
+                           backend=_backend_name(args.backend), closed=not args.no_closed_loop,
+                           progress=None if progress.quiet else progress.note)
+    print(f"crosscheck of '{system.name}' ({Path(path).name}) against the Lagrange reference:")
+    for line in rep.lines():
+        print(f"  {line}")
+    return EXIT_OK
+
+
 # ------------------------------------------------------------------- parser
 class _Formatter(argparse.RawDescriptionHelpFormatter):
     """Keeps the layout of examples and epilogs; descriptions are pre-wrapped by :func:`_wrap`."""
@@ -808,6 +847,24 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--param", action="append", metavar="NAME=VALUE",
                    help="parameter start value in the FMU (units allowed); repeatable")
     p.set_defaults(func=cmd_export_fmu)
+
+    p = sub.add_parser(
+        "crosscheck", help="compare a chain model (default: the finger) with the Lagrange reference",
+        description=_wrap("Run the cross-checks of thesis 3.1.5.2(b) on a serial-chain model whose inputs "
+                          "are tau1..n and outputs q1..n, w1..n: pointwise forward dynamics, mass matrix "
+                          "and gravity at random states, open-loop tracking under inverse-dynamics "
+                          "torques and closed-loop computed-torque control, against the independent "
+                          "Lagrange (MDH) model of finger.json. Prints the worst differences."),
+        epilog=EPILOG, formatter_class=_Formatter, parents=[common])
+    p.add_argument("file", metavar="FILE", nargs="?", help="the chain model (default: the bundled finger.bg)")
+    p.add_argument("--top", metavar="NAME", help="the model to use when FILE defines several")
+    p.add_argument("--reference", metavar="JSON", help="parameter file of the reference (default: finger.json)")
+    p.add_argument("--flow", metavar="FILE", help="also check a flow-driven variant of the chain")
+    p.add_argument("--efforts", metavar="NAMES", help="comma-separated joint effort outputs of the --flow model")
+    p.add_argument("--points", type=int, default=1000, help="random states for the pointwise check (default 1000)")
+    p.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop experiment")
+    p.add_argument("--backend", choices=("auto", "numpy", "c"), default="auto", help="generated-code backend")
+    p.set_defaults(func=cmd_crosscheck)
     return parser
 
 

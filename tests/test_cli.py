@@ -57,7 +57,7 @@ def test_help_lists_commands_and_exit_codes():
     assert "exit codes" in p.stdout and "70" in p.stdout
 
 
-@pytest.mark.parametrize("cmd", ["check", "equations", "simulate", "draw", "export-fmu"])
+@pytest.mark.parametrize("cmd", ["check", "equations", "simulate", "draw", "export-fmu", "crosscheck"])
 def test_every_command_has_help(cmd):
     p = run(cmd, "--help")
     assert p.returncode == 0
@@ -264,6 +264,22 @@ def test_simulate_unwritable_directory(tmp_path):
     p = run("simulate", RC, "--stop", 1, "-o", tmp_path / "no" / "such" / "dir.csv")
     assert p.returncode == 1
     assert "does not exist" in p.stderr
+    no_traceback(p)
+
+
+def test_structural_parameter_override(tmp_path):
+    # n fixes how many cells the loop builds: the override goes through the language
+    out = tmp_path / "chain.csv"
+    p = run("simulate", BG / "chain.bg", "--stop", 0.1, "--param", "n=2", "-o", out)
+    assert p.returncode == 0, p.stderr
+    header, _ = read_csv(out)
+    assert [h for h in header if h.endswith(".mass.p")] == ["cell[1].mass.p", "cell[2].mass.p"]
+
+
+def test_crosscheck_missing_model(tmp_path):
+    p = run("crosscheck", tmp_path / "finger.bg")
+    assert p.returncode == 1
+    assert "no such file" in p.stderr
     no_traceback(p)
 
 
