@@ -1,7 +1,10 @@
 """Export stage: FMI 2.0 FMUs built from generated model C.
 
-Takes generated model C (``bondgraph/codegen/bg_model.h``) plus an
-:class:`FmuDescription`; returns an ``.fmu`` archive (:func:`build_fmu`).
+Takes an :class:`~bondgraph.equations.EquationSystem` and returns an
+``.fmu`` archive (:func:`export_fmu`, :func:`export_file` from a ``.bg``
+file); one level down, generated model C (``bondgraph/codegen/bg_model.h``)
+plus an :class:`FmuDescription` (:func:`fmu_description`) give the archive
+(:func:`build_fmu`).
 """
 from .description import (
     FmuDependency,
@@ -17,6 +20,7 @@ from .description import (
     value_reference_layout,
 )
 from .fmu import build_fmu
+from .system import export_file, export_fmu, fmu_description, structural_dependencies
 
 __all__ = [
     "FmuDependency",
@@ -29,6 +33,10 @@ __all__ = [
     "FmuState",
     "ValueReferenceLayout",
     "build_fmu",
+    "export_file",
+    "export_fmu",
+    "fmu_description",
     "render_model_description",
+    "structural_dependencies",
     "value_reference_layout",
 ]

@@ -1,0 +1,327 @@
+"""From an equation system to an FMI 2.0 FMU.
+
+Stage: takes an :class:`~bondgraph.equations.EquationSystem` and returns the
+path of an ``.fmu`` archive (:func:`export_fmu`), or, one step earlier, the
+:class:`~bondgraph.export.description.FmuDescription` of the system
+(:func:`fmu_description`).  :func:`export_file` runs the whole pipeline from a
+``.bg`` file.
+
+The description follows ``bondgraph simulate``: states by
+``system.state_names``, inputs by ``system.input_names``, outputs by
+``system.output_names`` (its CSV columns) and parameters by
+``system.parameter_names``, in the order of the generated model C.  Start
+values are the parameter values (with overrides applied) and the initial
+states computed at those values.  The ``ModelStructure`` dependencies come
+from the equation program (:func:`structural_dependencies`).
+"""
+from __future__ import annotations
+
+import math
+import os
+from pathlib import Path
+from typing import TYPE_CHECKING, Callable, Mapping
+
+from ..errors import BondGraphError, Diagnostic, ExportError
+from .description import (
+    SOLVER_DORMAND_PRINCE,
+    SOLVER_ROSENBROCK,
+    FmuDependency,
+    FmuDescription,
+    FmuInput,
+    FmuOutput,
+    FmuParameter,
+    FmuSolverSettings,
+    FmuState,
+)
+from .fmu import build_fmu
+
+if TYPE_CHECKING:  # the equations stage (sympy, networkx) is imported when used
+    from ..equations import EquationSystem
+
+__all__ = [
+    "export_fmu",
+    "export_file",
+    "fmu_description",
+    "structural_dependencies",
+    "state_unit",
+    "SOLVERS",
+]
+
+#: Co-Simulation solver names accepted by :func:`export_fmu`.
+SOLVERS = {"dopri5": SOLVER_DORMAND_PRINCE, "rodas4": SOLVER_ROSENBROCK}
+
+# units of the energy variables of a storage element, by domain
+# (p of an I: effort integrated over time; q of a C: flow integrated over time)
+_MOMENTUM = {"electrical": "Wb", "rotational": "N.m.s", "rot3": "N.m.s",
+             "translational": "N.s", "trans3": "N.s", "hydraulic": "Pa.s",
+             "magnetic": "A.s"}
+_DISPLACEMENT = {"electrical": "C", "rotational": "rad", "rot3": "rad",
+                 "translational": "m", "trans3": "m", "hydraulic": "m3",
+                 "magnetic": "Wb"}
+_FLOW = {"electrical": "A", "rotational": "rad/s", "rot3": "rad/s",
+         "translational": "m/s", "trans3": "m/s", "hydraulic": "m3/s", "magnetic": "V"}
+_EFFORT = {"electrical": "V", "rotational": "N.m", "rot3": "N.m",
+           "translational": "N", "trans3": "N", "hydraulic": "Pa", "magnetic": "A"}
+
+
+def state_unit(system: EquationSystem, index: int) -> str:
+    """The unit of state ``index`` when it is known, else ``""``.
+
+    An integrator state has its declared unit; a storage element's ``q`` or
+    ``p`` and a generalised velocity or effort get the unit of their domain
+    (``rotational`` I.p is ``N.m.s``, ``electrical`` C.q is ``C`` ...).
+    """
+    st = system.states[index]
+    if st.unit:
+        return str(st.unit)
+    model = getattr(system, "model", None)
+    elements = getattr(model, "elements", {}) or {}
+    el = elements.get(st.element)
+    domain = getattr(el, "domain", None)
+    if domain is None:
+        return ""
+    table = {"I.p": _MOMENTUM, "C.q": _DISPLACEMENT, "velocity": _FLOW,
+             "effort": _EFFORT}.get(st.kind)
+    return table.get(domain, "") if table else ""
+
+
+# ---------------------------------------------------------------------------
+# dependencies
+# ---------------------------------------------------------------------------
+
+def _bits(mask: int):
+    while mask:
+        low = mask & -mask
+        yield low.bit_length() - 1
+        mask ^= low
+
+
+def structural_dependencies(system: EquationSystem) -> tuple[list[FmuDependency], list[FmuDependency]]:
+    """The states and inputs each ``der(x)`` and each output depends on.
+
+    Walks ``system.program`` once, keeping for every variable a Python int
+    bitset (bit ``k`` = state ``k``, bit ``nx + j`` = input ``j``) of the
+    states and inputs it depends on transitively.  Every variable of a
+    :class:`~bondgraph.equations.Block` (an algebraic loop or a mass-matrix
+    system) depends on the union of the block's inputs.  Time and
+    parameters carry no bits.
+
+    Returns
+    -------
+    (derivative_dependencies, output_dependencies)
+        One :class:`FmuDependency` per state and per output, in system order.
+    """
+    import sympy as sp
+
+    from ..equations import Assign, Block
+
+    nx = len(system.states)
+    mask: dict = {}
+    for k, st in enumerate(system.states):
+        mask[st.symbol] = 1 << k
+    for j, item in enumerate(system.inputs):
+        mask[item[1]] = 1 << (nx + j)
+    get = mask.get
+
+    def of(expr) -> int:
+        m = 0
+        for a in expr.free_symbols:
+            m |= get(a, 0)
+        return m
+
+    for st in system.program:
+        if isinstance(st, Assign):
+            mask[st.symbol] = of(st.expr)
+        elif isinstance(st, Block):
+            m = 0
+            for a in st.inner:
+                m |= of(a.expr)
+            for r in st.residuals:
+                m |= of(r)
+            for v in st.tears:
+                mask[v] = m
+            for a in st.inner:
+                mask[a.symbol] = m
+        else:
+            raise ExportError(f"internal error: unknown program step {st!r}")
+
+    state_mask = (1 << nx) - 1
+
+    def dep(m: int) -> FmuDependency:
+        return FmuDependency(states=list(_bits(m & state_mask)),
+                             inputs=[b - nx for b in _bits(m >> nx << nx)])
+
+    ders = [dep(mask.get(st.derivative, 0)) for st in system.states]
+    outs = [dep(mask.get(sp.Symbol(f"out:{name}", real=True), 0)) for name in system.output_names]
+    return ders, outs
+
+
+# ---------------------------------------------------------------------------
+# description
+# ---------------------------------------------------------------------------
+
+def _unit(u) -> str:
+    return "" if u is None else str(u).strip()
+
+
+def _parameter_values(system: EquationSystem, params: Mapping[str, float] | None) -> dict[str, float]:
+    values = {name: float(v) for name, _s, v, _u in system.parameters}
+    diags: list[Diagnostic] = []
+    for name, value in (params or {}).items():
+        if name not in values:
+            known = ", ".join(sorted(values)) or "none"
+            diags.append(Diagnostic(f"unknown parameter '{name}' (known: {known})", path=name))
+            continue
+        try:
+            v = float(value)
+        except (TypeError, ValueError):
+            diags.append(Diagnostic(f"parameter '{name}': {value!r} is not a number", path=name))
+            continue
+        if not math.isfinite(v):
+            diags.append(Diagnostic(f"parameter '{name}': {value!r} is not finite", path=name))
+            continue
+        values[name] = v
+    if diags:
+        raise ExportError(f"invalid parameter overrides for model '{system.name}'", diagnostics=diags)
+    return values
+
+
+def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | None = None,
+                    model_name: str | None = None, solver: str = "dopri5", rtol: float = 1e-6,
+                    atol: float = 1e-9, max_step: float = 0.0) -> FmuDescription:
+    """The :class:`FmuDescription` of ``system``.
+
+    Parameters
+    ----------
+    system : EquationSystem
+    params : mapping, optional
+        Parameter values (SI numbers) replacing the model's; they become the
+        parameters' start values and the initial states are computed with them.
+    model_name : str, optional
+        ``modelName`` of the FMU (default ``system.name``); the model
+        identifier is made from it.
+    solver, rtol, atol, max_step
+        Defaults of the Co-Simulation solver (``"dopri5"`` or ``"rodas4"``),
+        all tunable in the FMU.
+
+    Raises
+    ------
+    ExportError
+        Unknown or non-numeric parameter overrides (all at once), an unknown
+        solver, or initial states that are not finite numbers.
+    """
+    if solver not in SOLVERS:
+        raise ExportError(f"unknown solver {solver!r} (use {' or '.join(map(repr, SOLVERS))})")
+    values = _parameter_values(system, params)
+    try:
+        x0 = system.initial_state(values)
+    except (BondGraphError, TypeError, ValueError) as exc:
+        raise ExportError(f"the initial states of model '{system.name}' cannot be computed: {exc}") from None
+    diags = [Diagnostic(f"initial value of state '{name}' is {x0[k]!r}", path=name)
+             for k, name in enumerate(system.state_names) if not math.isfinite(float(x0[k]))]
+    if diags:
+        raise ExportError(f"non-finite initial states in model '{system.name}'", diagnostics=diags)
+
+    der_deps, out_deps = structural_dependencies(system)
+    states = []
+    for k, st in enumerate(system.states):
+        what = f"{st.kind} of {st.element}" if st.element and st.element != st.name else st.kind
+        states.append(FmuState(st.name, state_unit(system, k), float(x0[k]), what or "state"))
+    inputs = [FmuInput(name, _unit(unit), float(default)) for name, _s, default, unit in system.inputs]
+    outputs = [FmuOutput(name, _unit(unit)) for name, _e, unit in system.outputs]
+    parameters = [FmuParameter(name, _unit(unit), values[name])
+                  for name, _s, _v, unit in system.parameters]
+    return FmuDescription(
+        model_name=model_name or system.name,
+        description=f"bond-graph model {system.name}",
+        states=states,
+        inputs=inputs,
+        outputs=outputs,
+        parameters=parameters,
+        derivative_dependencies=der_deps,
+        output_dependencies=out_deps,
+        has_mass_matrix=bool(system.has_mass_matrix),
+        solver=FmuSolverSettings(solver=SOLVERS[solver], rtol=float(rtol), atol=float(atol),
+                                 max_step=float(max_step)),
+    )
+
+
+# ---------------------------------------------------------------------------
+# export
+# ---------------------------------------------------------------------------
+
+def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type: str = "both",
+               params: Mapping[str, float] | None = None, overwrite: bool = False,
+               progress: Callable[[str], None] | None = None, solver: str = "dopri5",
+               rtol: float = 1e-6, atol: float = 1e-9, max_step: float = 0.0,
+               model_name: str | None = None, sources: bool = True) -> Path:
+    """Export ``system`` as an FMI 2.0 FMU (Model Exchange and/or Co-Simulation).
+
+    Parameters
+    ----------
+    system : EquationSystem
+    out_path : path
+        The ``.fmu`` file to write.
+    fmi_type : str
+        ``"both"`` (default), ``"me"``/``"ModelExchange"`` or ``"cs"``/``"CoSimulation"``.
+    params : mapping, optional
+        Parameter overrides (SI numbers); they are the FMU's start values.
+    overwrite : bool
+        Replace an existing ``out_path`` (otherwise that is an error).
+    progress : callable, optional
+        Called with a short message before each slow step.
+    solver, rtol, atol, max_step
+        Defaults of the embedded Co-Simulation solver: ``"dopri5"``
+        (Dormand-Prince 5(4)) or ``"rodas4"`` (stiff Rosenbrock).
+    model_name : str, optional
+        ``modelName`` (default ``system.name``).
+    sources : bool
+        Ship ``sources/`` so that an importer can rebuild the binary.
+
+    Returns
+    -------
+    Path
+        ``out_path``.
+
+    Raises
+    ------
+    ExportError
+        Invalid overrides or settings, an existing output without
+        ``overwrite``, C that cannot be generated, missing gcc or FMPy, a
+        compile error.
+    """
+    from ..codegen.c import generate_c
+
+    say = progress or (lambda _msg: None)
+    out = Path(out_path)
+    if out.exists() and not overwrite:  # fail before the slow steps
+        raise ExportError(f"{out} already exists (pass overwrite=True to replace it)")
+    say("describing the FMU variables and dependencies")
+    desc = fmu_description(system, params=params, model_name=model_name, solver=solver,
+                           rtol=rtol, atol=atol, max_step=max_step)
+    say("generating the model C")
+    try:
+        source = generate_c(system, model_id=desc.identifier)
+    except ExportError:
+        raise
+    except BondGraphError as exc:
+        raise ExportError(f"cannot generate C for model '{system.name}'",
+                          diagnostics=exc.diagnostics) from None
+    return build_fmu(source, desc, out, fmi_type=fmi_type, sources=sources,
+                     overwrite=overwrite, progress=progress)
+
+
+def export_file(path: str | os.PathLike, out_path: str | os.PathLike, *,
+                params: Mapping[str, object] | None = None, top: str | None = None,
+                **kw) -> Path:
+    """Load a ``.bg`` file, compile it and export it (see :func:`export_fmu`).
+
+    ``params`` go to :func:`bondgraph.lang.load_model`, so values may carry
+    units (``"2 Ohm"``); the other keyword arguments go to :func:`export_fmu`.
+    """
+    from ..equations import compile_model
+    from ..lang import load_model
+
+    model = load_model(path, params=dict(params) if params else None, top=top)
+    system = compile_model(model)
+    return export_fmu(system, out_path, **kw)
