@@ -336,3 +336,28 @@ def test_blocks_in_work_memory_give_the_same_numbers(monkeypatch, tmp_path):
             assert close(cm.derivatives(t, x, u, p), pm.derivatives(t, x, u, p), 1e-12)
             for got, want in zip(cm.jacobian(t, x, u, p), jac_np(t, x, u, p)):
                 assert close(got, want, 1e-12)
+
+
+def test_chunked_functions_give_the_same_numbers(monkeypatch, tmp_path):
+    """Big programs are split into chunk functions with the variables in `work`; force that."""
+    import bondgraph.codegen.c as cmod
+
+    monkeypatch.setenv("BONDGRAPH_CACHE", str(tmp_path))
+    monkeypatch.setattr(cmod, "CHUNK_STEPS", 3)
+    monkeypatch.setattr(cmod, "CHUNK_LINES", 3)
+    for stack in (32, 1):
+        monkeypatch.setattr(cmod, "STACK_BLOCK", stack)
+        for name in ("rlc", "pendulum2", "nonlinear_bridge"):
+            system = system_of(name)
+            cm, pm = compile_c_model(system), generate_python(system)
+            assert "bg__derivatives_1(" in cm.source
+            jac_np = jacobian_functions(system)
+            for t, x, u, p in random_points(system, n=3, seed=3):
+                assert close(cm.derivatives(t, x, u, p), pm.derivatives(t, x, u, p), 1e-12)
+                assert close(cm.outputs(t, x, u, p), pm.outputs(t, x, u, p), 1e-12)
+                for got, want in zip(cm.jacobian(t, x, u, p), jac_np(t, x, u, p)):
+                    assert close(got, want, 1e-12)
+    with pytest.raises(SimulationError, match="singular"):
+        two = two_inertias(J1=-4.0, J2=1.0, n=2.0)
+        u, p = defaults(two)
+        compile_c_model(two).derivatives(0.0, two.initial_state(), u, p)

@@ -55,6 +55,11 @@ CC = "gcc"
 BIG_PROGRAM = 20000
 #: Blocks up to this size keep their matrices on the stack; bigger ones use ``work``.
 STACK_BLOCK = 32
+#: Functions with more program steps than this are split into chunks of about
+#: CHUNK_LINES lines, with the program variables kept in ``work``: gcc's time
+#: grows faster than linearly with the size of one straight-line function.
+CHUNK_STEPS = 1500
+CHUNK_LINES = 400
 
 # reason codes written to work[1]
 _SINGULAR, _NAN_MATRIX, _NO_CONVERGENCE, _NAN_DERIVATIVE, _NAN_JACOBIAN = 1, 2, 3, 4, 5
@@ -90,8 +95,9 @@ class _CPrinter(C99CodePrinter):
 class _Namer:
     """Symbols -> C names: t, x[k], u[k], p[k] and locals v0, v1, ..."""
 
-    def __init__(self, layout: Layout):
+    def __init__(self, layout: Layout, chunked: bool = False):
         self.names: dict = {}
+        self.chunked = chunked
         for s, (arr, k) in layout.sources().items():
             self.names[s] = "t" if k is None else f"{arr}[{k}]"
         self.count = 0
@@ -99,7 +105,7 @@ class _Namer:
 
     def new(self, sym: sp.Symbol) -> str:
         if sym not in self.names:
-            self.names[sym] = f"v{self.count}"
+            self.names[sym] = f"V[{self.count}]" if self.chunked else f"v{self.count}"
             self.count += 1
         return self.names[sym]
 
@@ -142,8 +148,39 @@ class _Emitter:
     def __init__(self, system: EquationSystem, nm: _Namer, lines: list):
         self.nm = nm
         self.lines = lines
+        self.chunked = nm.chunked
+        self.chunks: list = []  # finished chunks (chunked mode)
         self.block_id = {id(b): i + 1 for i, b in enumerate(system.blocks)}
         self.work = _WORK_HEADER  # doubles of work needed
+        # statements to emit as soon as a symbol is known: results are stored
+        # right away, so no value stays live to the end of a huge function
+        self.sinks: dict = {}
+
+    def sink(self, sym, statement: str) -> None:
+        self.sinks.setdefault(sym, []).append(statement)
+
+    def flush(self, syms, ind: str = "    ") -> None:
+        for s in syms:
+            for stmt in self.sinks.pop(s, ()):
+                self.lines.append(ind + stmt.format(self.nm.names[s]))
+
+    def define(self, lhs: str, rhs: str, ind: str) -> None:
+        self.lines.append(f"{ind}{lhs} = {rhs};" if self.chunked else f"{ind}const double {lhs} = {rhs};")
+
+    def declare(self, names: list, ind: str, zero: bool = False) -> None:
+        if self.chunked:
+            if zero:
+                self.lines.extend(f"{ind}{n} = 0.0;" for n in names)
+            return
+        init = " = 0.0" if zero else ""
+        for k in range(0, len(names), 16):
+            self.lines.append(f"{ind}double {', '.join(n + init for n in names[k:k + 16])};")
+
+    def split(self) -> None:
+        """In chunked mode, start a new chunk once the current one is long enough."""
+        if self.chunked and len(self.lines) >= CHUNK_LINES:
+            self.chunks.append(self.lines)
+            self.lines = []
 
     def matrices(self, n: int, per: int, ind: str) -> list[str]:
         """Declarations of `per` n*n matrices J<k>_ and vectors r_, piv_."""
@@ -176,9 +213,11 @@ class _Emitter:
     def step(self, st, ind: str = "    ") -> None:
         if isinstance(st, Assign):
             lhs = self.nm.new(st.symbol)
-            self.lines.append(f"{ind}const double {lhs} = {self.nm.expr(st.expr)};")
+            self.define(lhs, self.nm.expr(st.expr), ind)
+            self.flush([st.symbol], ind)
         elif isinstance(st, Block):
             self.block(st, ind)
+            self.flush(st.tears + [a.symbol for a in st.inner], ind)
         else:
             raise SimulationError(f"internal error: unknown program step {st!r}")
 
@@ -190,10 +229,8 @@ class _Emitter:
         kind = "linear" if b.linear else "nonlinear"
         L.append(f"{ind}/* block {bid}: {kind}, {n} tear(s); {_comment(', '.join(b.origins[:6]))} */")
         tn = [nm.new(tv) for tv in b.tears]
-        L.append(f"{ind}double {', '.join(f'{x} = 0.0' for x in tn)};")
-        others = [nm.new(a.symbol) for a in b.inner + jac]
-        for k in range(0, len(others), 16):
-            L.append(f"{ind}double {', '.join(others[k:k + 16])};")
+        self.declare(tn, ind, zero=True)
+        self.declare([nm.new(a.symbol) for a in b.inner + jac], ind)
         L.append(f"{ind}{{")
         ii = ind + "    "
         L.extend(self.matrices(n, 1, ii))
@@ -233,15 +270,13 @@ class _Emitter:
         nm, L = self.nm, self.lines
         b = s.block
         n = b.size
-        outs = [nm.new(s.tear_sens[k][c]) for c in s.columns for k in range(n)]
-        for k in range(0, len(outs), 16):
-            L.append(f"{ind}double {', '.join(outs[k:k + 16])};")
+        self.declare([nm.new(s.tear_sens[k][c]) for c in s.columns for k in range(n)], ind)
         L.append(f"{ind}{{ /* sensitivities of block {self.block_id[id(b)]} */")
         ii = ind + "    "
         for a in ordered_jacobian(b):  # J at the solved point
             L.append(f"{ii}{nm.names[a.symbol]} = {nm.expr(a.expr)};")
         for a in s.explicit:
-            L.append(f"{ii}const double {nm.new(a.symbol)} = {nm.expr(a.expr)};")
+            self.define(nm.new(a.symbol), nm.expr(a.expr), ii)
         L.extend(self.matrices(n, 2, ii))
         self.fill(b, "J0_", ii)
         for c in s.columns:
@@ -253,6 +288,7 @@ class _Emitter:
             for k in range(n):
                 L.append(f"{ii}{nm.names[s.tear_sens[k][c]]} = r_[{k}];")
         L.append(f"{ind}}}")
+        self.flush([s.tear_sens[k][c] for c in s.columns for k in range(n)], ind)
 
 
 _HEAD = """\
@@ -263,6 +299,16 @@ _HEAD = """\
 #include "bg_linalg.h"
 
 {macros}
+#if defined(__STDC_VERSION__) && __STDC_VERSION__ >= 199901L
+#define BG__RESTRICT restrict
+#else
+#define BG__RESTRICT
+#endif
+#if defined(__GNUC__)
+#define BG__NOINLINE __attribute__((noinline))
+#else
+#define BG__NOINLINE
+#endif
 #define BG__FAIL(where, why) do {{ work[0] = (where); work[1] = (why); \\
     return (why) == {sing} ? BG_ERR_SINGULAR : BG_ERR_NAN; }} while (0)
 
@@ -277,7 +323,8 @@ const double bg_input_defaults[] = {{{udef}}};
 const double bg_state_initial[] = {{{x0}}};
 """
 
-_SIG = "(double t, const double *x, const double *u, const double *p, {extra}double *work)"
+_SIG = ("(double t, const double *BG__RESTRICT x, const double *BG__RESTRICT u, const double *BG__RESTRICT p, "
+        "{extra}double *BG__RESTRICT work)")
 
 
 def _macro_defines() -> str:
@@ -300,6 +347,44 @@ def _doubles(vals) -> str:
     return ", ".join(vals) if vals else "0.0"
 
 
+def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: int) -> tuple[str, int]:
+    """One contract function (split into chunks for big programs); returns (C text, work needed)."""
+    chunked = len(steps) > CHUNK_STEPS
+    nm = _Namer(layout, chunked)
+    em = _Emitter(system, nm, [])
+    head, tail = setup(em)
+    for st in steps:
+        if isinstance(st, BlockSensitivity):
+            em.sensitivity(st, "    ")
+        else:
+            em.step(st)
+        em.split()
+    _check_flushed(em, name)
+    sig = _SIG.format(extra="".join(f"double *BG__RESTRICT {o}, " for o in outs))
+    prologue = "    (void)t; (void)x; (void)u; (void)p; (void)work;"
+    if not chunked:
+        body = [f"int {name}{sig}", "{", prologue] + head + em.lines + tail + ["    return BG_OK;", "}"]
+        return "\n".join(body), em.work
+    chunks = em.chunks + ([em.lines] if em.lines else [])
+    csig = sig[:-1] + ", double *BG__RESTRICT V)"
+    args = ", ".join(("t", "x", "u", "p") + outs + ("work", "V"))
+    parts = []
+    for i, lines in enumerate(chunks):
+        parts.append("\n".join([f"static BG__NOINLINE int bg__{name[3:]}_{i}{csig}", "{", prologue + " (void)V;"]
+                               + lines + ["    return BG_OK;", "}"]))
+    main = [f"int {name}{sig}", "{", prologue] + head + [f"    double *V = work + {voff};", "    int rc_;"]
+    main += [f"    if ((rc_ = bg__{name[3:]}_{i}({args}))) return rc_;" for i in range(len(chunks))]
+    main += tail + ["    return BG_OK;", "}"]
+    parts.append("\n".join(main))
+    return "\n\n".join(parts), max(em.work, voff + nm.count)
+
+
+def _check_flushed(em: _Emitter, where: str) -> None:
+    if em.sinks:
+        missing = ", ".join(sorted(str(s) for s in em.sinks)[:5])
+        raise SimulationError(f"internal error: {where} never computes {missing}")
+
+
 def generate_c(system: EquationSystem, *, model_id: str = "model") -> str:
     """One self-contained C file defining every symbol of ``bg_model.h``.
 
@@ -317,65 +402,63 @@ def generate_c(system: EquationSystem, *, model_id: str = "model") -> str:
     """
     layout = Layout.of(system)
     nx, nu, ny = len(layout.states), len(layout.inputs), len(layout.outputs)
-    work = _WORK_HEADER
+    big = [b.size for b in system.blocks if b.size > STACK_BLOCK]
+    voff = _WORK_HEADER + max([2 * n * n + n for n in big], default=0)
     fns = []
-    prologue = "    (void)t; (void)x; (void)u; (void)p; (void)work;"
+    work = _WORK_HEADER
 
-    # --- derivatives
-    nm = _Namer(layout)
-    lines = ["int bg_derivatives" + _SIG.format(extra="double *dx, ") + "\n{", prologue]
-    em = _Emitter(system, nm, lines)
-    for st in system.derivative_program():
-        em.step(st)
-    for k, d in enumerate(layout.derivatives):
-        lines.append(f"    dx[{k}] = {nm.names[d]};")
-    if nx:
-        lines.append(f"    for (int i_ = 0; i_ < {nx}; ++i_) if (!isfinite(dx[i_])) "
-                     f"BG__FAIL(i_, {_NAN_DERIVATIVE});")
-    lines.append("    return BG_OK;\n}")
-    fns.append("\n".join(lines))
-    work = max(work, em.work)
+    # --- derivatives: every dx[k] is stored as soon as it is known
+    def der_setup(em):
+        for k, d in enumerate(layout.derivatives):
+            em.sink(d, f"dx[{k}] = {{0}};")
+        tail = [f"    for (int i_ = 0; i_ < {nx}; ++i_) if (!isfinite(dx[i_])) "
+                f"BG__FAIL(i_, {_NAN_DERIVATIVE});"] if nx else []
+        return [], tail
 
     # --- outputs
-    nm = _Namer(layout)
-    lines = ["int bg_outputs" + _SIG.format(extra="double *y, ") + "\n{", prologue]
-    em = _Emitter(system, nm, lines)
-    for st in system.output_program():
-        em.step(st)
-    for k, o in enumerate(layout.outputs):
-        lines.append(f"    y[{k}] = {nm.names[o]};")
-    lines.append("    return BG_OK;\n}")
-    fns.append("\n".join(lines))
-    work = max(work, em.work)
+    def out_setup(em):
+        for k, o in enumerate(layout.outputs):
+            em.sink(o, f"y[{k}] = {{0}};")
+        return [], []
 
-    # --- jacobian
+    # --- jacobian: zero the requested matrices, store every entry once it is known
     jp = jacobian_program(system)
-    nm = _Namer(layout)
-    lines = ["int bg_jacobian" + _SIG.format(extra="double *dfdx, double *dfdu, double *dydx, double *dydu, ")
-             + "\n{", prologue]
-    em = _Emitter(system, nm, lines)
+    arrays = ("dfdx", "dfdu", "dydx", "dydu")
+    sizes = {"dfdx": (nx, nx), "dfdu": (nx, nu), "dydx": (ny, nx), "dydu": (ny, nu)}
+    computed = {a.symbol for a in jp.steps if isinstance(a, Assign)}
     for st in jp.steps:
-        if isinstance(st, BlockSensitivity):
-            em.sensitivity(st, "    ")
-        else:
-            em.step(st)
-    work = max(work, em.work)
-    for rows, names, (nrow) in ((jp.state_rows, ("dfdx", "dfdu"), nx), (jp.output_rows, ("dydx", "dydu"), ny)):
-        for part, (arr, ncol) in enumerate(zip(names, (nx, nu))):
-            if nrow * ncol == 0:
-                continue
-            lines.append(f"    if ({arr}) {{")
-            lines.append(f"        for (int i_ = 0; i_ < {nrow * ncol}; ++i_) {arr}[i_] = 0.0;")
+        if isinstance(st, Block):
+            computed |= set(st.tears) | {a.symbol for a in st.inner}
+        elif isinstance(st, BlockSensitivity):
+            computed |= {v for d in st.tear_sens for v in d.values()}
+
+    def jac_setup(em):
+        head, tail = [], []
+        for arr in arrays:
+            n = sizes[arr][0] * sizes[arr][1]
+            if n:
+                head.append(f"    if ({arr}) for (int i_ = 0; i_ < {n}; ++i_) {arr}[i_] = 0.0;")
+                tail.append(f"    if ({arr}) for (int i_ = 0; i_ < {n}; ++i_) if (!isfinite({arr}[i_])) "
+                            f"BG__FAIL(i_, {_NAN_JACOBIAN});")
+        for rows, (ax, au) in ((jp.state_rows, arrays[:2]), (jp.output_rows, arrays[2:])):
             for i, row in enumerate(rows):
                 for c in sorted(row):
-                    col = c - nx * part
-                    if 0 <= col < ncol and (c < nx) == (part == 0):
-                        lines.append(f"        {arr}[{i * ncol + col}] = {nm.expr(row[c])};")
-            lines.append(f"        for (int i_ = 0; i_ < {nrow * ncol}; ++i_) if (!isfinite({arr}[i_])) "
-                         f"BG__FAIL(i_, {_NAN_JACOBIAN});")
-            lines.append("    }")
-    lines.append("    return BG_OK;\n}")
-    fns.append("\n".join(lines))
+                    arr, col = (ax, c) if c < nx else (au, c - nx)
+                    stmt = f"if ({arr}) {arr}[{i * sizes[arr][1] + col}] = {{0}};"
+                    v = row[c]
+                    if v in computed:
+                        em.sink(v, stmt)
+                    else:  # a number, parameter, state or input
+                        head.append("    " + stmt.format(em.nm.expr(v)))
+        return head, tail
+
+    for name, outs, steps, setup in (
+            ("bg_derivatives", ("dx",), system.derivative_program(), der_setup),
+            ("bg_outputs", ("y",), system.output_program(), out_setup),
+            ("bg_jacobian", arrays, jp.steps, jac_setup)):
+        text, need = _function(system, layout, name, outs, steps, setup, voff)
+        fns.append(text)
+        work = max(work, need)
 
     head = _HEAD.format(
         name=_comment(f"{system.name} ({model_id})"), macros=_macro_defines(), sing=_SINGULAR,
