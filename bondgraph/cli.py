@@ -674,6 +674,8 @@ def _export_fmu(system, out_path, fmi_types=("ModelExchange", "CoSimulation"), p
 
 def cmd_export_fmu(args, progress: Progress) -> int:
     out = _output_path(args.output, args.file, "-o", (".fmu",))
+    if out.exists() and not args.force:
+        raise CliError(f"-o {args.output}: the file exists already (pass --force to replace it)")
     exporter = _fmu_builder()
     if exporter is None:
         raise CliError("export-fmu is not available in this installation (no bondgraph.export)", EXIT_USAGE)
@@ -684,12 +686,12 @@ def cmd_export_fmu(args, progress: Progress) -> int:
     fmi_types = {"me": ["ModelExchange"], "cs": ["CoSimulation"], "both": ["ModelExchange", "CoSimulation"]}
     with progress.step("building the FMU"):
         _call_exporter(exporter, system, out, fmi_types[args.fmi_type],
-                       None if progress.quiet else progress.note)
+                       None if progress.quiet else progress.note, overwrite=args.force)
     progress.note(f"wrote {out}")
     return EXIT_OK
 
 
-def _call_exporter(exporter, system, out, fmi_types, note):
+def _call_exporter(exporter, system, out, fmi_types, note, overwrite=False):
     """Call ``exporter(system, out, ...)`` with the keyword arguments it accepts."""
     import inspect
 
@@ -700,7 +702,7 @@ def _call_exporter(exporter, system, out, fmi_types, note):
     elif "fmi_type" in names:
         kw["fmi_type"] = "both" if len(fmi_types) == 2 else fmi_types[0]
     if "overwrite" in names:
-        kw["overwrite"] = True  # documented: outputs are overwritten
+        kw["overwrite"] = overwrite  # an existing FMU is replaced only with --force
     if "progress" in names and note is not None:
         kw["progress"] = note
     return exporter(system, str(out), **kw)
@@ -846,6 +848,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="Model Exchange, Co-Simulation or both (default: both)")
     p.add_argument("--param", action="append", metavar="NAME=VALUE",
                    help="parameter start value in the FMU (units allowed); repeatable")
+    p.add_argument("--force", action="store_true", help="replace OUT.fmu if it exists already")
     p.set_defaults(func=cmd_export_fmu)
 
     p = sub.add_parser(
