@@ -6,7 +6,7 @@ Public entry points
 -------------------
 parse(text, filename)
     Syntax only; returns an :class:`ast.Module` or raises :class:`BgSyntaxError`.
-load_model(path, params=None, initial=None, top=None)
+load_model(path, params=None, initial=None, top=None, data=None)
     Read a ``.bg`` file and return the flat :class:`~bondgraph.model.Model`.
 load_model_text(text, filename="<string>", params=None, initial=None, top=None)
     The same from a string (imports resolve from the current folder).
@@ -45,7 +45,7 @@ __all__ = [
 
 
 def load_model(path: str | Path, params: dict | None = None, initial: dict | None = None,
-               top: str | None = None) -> Model:
+               top: str | None = None, data: dict | None = None) -> Model:
     """Load a ``.bg`` file and elaborate it into a :class:`~bondgraph.model.Model`.
 
     Parameters
@@ -61,16 +61,20 @@ def load_model(path: str | Path, params: dict | None = None, initial: dict | Non
         element (``"motor.L"``).
     top : str, optional
         The component or model to elaborate (see the module docstring).
+    data : dict, optional
+        Data-table overrides by the name of a ``data`` statement: a dict (the
+        table itself) or a path to a JSON file, used instead of the file the
+        statement names, e.g. ``data={"F": random_chain(5, seed=1)}``.
     """
     p = Path(path)
     try:
         text = p.read_text(encoding="utf-8")
     except (OSError, UnicodeDecodeError) as e:
         raise ElaborationError(f"cannot read '{p}': {e}") from None
-    return elaborate(text, str(p), p, params=params, initial=initial, top=top)
+    return elaborate(text, str(p), p, params=params, initial=initial, top=top, data=data)
 
 
 def load_model_text(text: str, filename: str = "<string>", params: dict | None = None,
-                    initial: dict | None = None, top: str | None = None) -> Model:
+                    initial: dict | None = None, top: str | None = None, data: dict | None = None) -> Model:
     """Elaborate ``.bg`` source text; see :func:`load_model`."""
-    return elaborate(text, filename, None, params=params, initial=initial, top=top)
+    return elaborate(text, filename, None, params=params, initial=initial, top=top, data=data)

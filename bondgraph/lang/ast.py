@@ -15,7 +15,7 @@ __all__ = [
     "Node", "Expr", "Number", "Quantity", "Name", "Call", "Array", "BinOp", "UnaryOp",
     "Attr", "Index", "UnitDecl", "Stmt", "Import", "Data", "Let", "Param", "Input",
     "PortType", "Port", "LawEq", "Decl", "Arg", "Ref", "Arrow", "Connect", "Integrate",
-    "Output", "For", "Component", "Module", "InstName",
+    "Output", "Signal", "For", "Component", "Module", "InstName",
 ]
 
 
@@ -223,6 +223,16 @@ class Integrate(Stmt):
     unit: UnitDecl | None
     expr: Expr
     init: Expr | None = None
+
+
+@dataclass(frozen=True)
+class Signal(Stmt):
+    """``signal name = expr``: a named algebraic signal, computed once (``Model.define``)."""
+
+    name: InstName
+    unit: UnitDecl | None
+    expr: Expr
+    doc: str | None = None
 
 
 @dataclass(frozen=True)

@@ -49,6 +49,13 @@ ELEMENT_KEYWORDS = {
     "GY": "GY", "MGY": "GY", "0": "0", "1": "1", "junction0": "0", "junction1": "1",
 }
 
+#: options an element accepts as arguments: name -> (element kinds, allowed words or () for a number)
+ELEMENT_OPTIONS: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {
+    "orthogonal": (("TF",), ()),                     # modulus M with M^-1 = M^T (rotations)
+    "invertible": (("TF", "GY"), ()),                # may the square modulus be inverted?
+    "causality": (("R",), ("resistance", "conductance")),  # fixed causality of an R
+}
+
 MAX_LOOP = 10000
 MAX_INSTANCES = 20000
 MAX_EXPONENT = 64
@@ -83,6 +90,7 @@ class FElem:
     dims: tuple[int, int] | None = None  # TF/GY: (port1, port2)
     typed_dim: bool = False
     model_el: Any = None
+    options: dict = field(default_factory=dict)
     bonds_in: int = 0
     bonds_out: int = 0
 
@@ -329,10 +337,13 @@ def _fmt_dim(d) -> str:
 class Elaborator:
     """Turns a root :class:`FileCtx` into a :class:`Model`; see the module docstring."""
 
-    def __init__(self, params: dict | None = None, initial: dict | None = None):
+    def __init__(self, params: dict | None = None, initial: dict | None = None,
+                 data: dict | None = None):
         self.diags: list[Diagnostic] = []
         self.params_override = dict(params or {})
         self.initial_override = dict(initial or {})
+        self.data_override = dict(data or {})
+        self.used_data: set[str] = set()
         self.used_params: set[str] = set()
         self.used_initial: set[str] = set()
         self.files: dict[str, FileCtx] = {}
@@ -345,6 +356,7 @@ class Elaborator:
         self.param_values: dict[sp.Symbol, float] = {}
         self.inputs: dict[str, tuple] = {}
         self.integrators: dict[str, tuple] = {}
+        self.signal_defs: dict[str, tuple] = {}
         self.outputs: dict[str, tuple] = {}
         self.sensors: list[Sensor] = []
         self.placeholders: dict[sp.Symbol, Any] = {}
@@ -431,6 +443,9 @@ class Elaborator:
             ctx.components[name] = entry
 
     def _load_data(self, ctx: FileCtx, item: ast.Data):
+        if item.name in self.data_override:
+            self.used_data.add(item.name)
+            return self._override_data(item)
         found = find_file(item.path, ctx.dirs)
         if found is None:
             self.error(f"cannot find data file '{item.path}'", item.span)
@@ -441,6 +456,21 @@ class Elaborator:
             self.error(f"cannot read data file '{item.path}': {e}", item.span)
             return (POISON, None)
         return (DataNode(obj, item.name), None)
+
+    def _override_data(self, item: ast.Data):
+        """The table given by ``data={name: dict_or_path}`` instead of the file."""
+        v = self.data_override[item.name]
+        if isinstance(v, (str, Path)):
+            try:
+                v = json.loads(Path(v).read_text(encoding="utf-8"))
+            except (OSError, UnicodeDecodeError, ValueError) as e:
+                self.error(f"cannot read data file '{v}' given for '{item.name}': {e}", item.span)
+                return (POISON, None)
+        if not isinstance(v, (dict, list)):
+            self.error(f"the data given for '{item.name}' must be a table (dict or list) or a JSON "
+                       f"file path, not {type(v).__name__}", item.span)
+            return (POISON, None)
+        return (DataNode(v, item.name), None)
 
     # ---------------------------------------------------------- instantiate
     def instantiate(self, comp: ast.Component, file: FileCtx, prefix: str,
@@ -515,6 +545,14 @@ class Elaborator:
         self._declare_value(scope.values, st.name, val, st.span, scope)
 
     def st_Data(self, st: ast.Data, scope: Scope, args) -> None:
+        bound = args.pop(st.name, None)
+        if bound is not None:
+            arg, val, _ = bound
+            if not isinstance(val, DataNode):
+                self.fail(f"'{st.name}' of '{scope.comp.name}' is a data table; pass a table "
+                          f"(a 'data' name or one of its fields), not a value", arg.span)
+            self._declare_value(scope.values, st.name, (val, None), st.span, scope)
+            return
         self._declare_value(scope.values, st.name, self._load_data(scope.file, st), st.span, scope)
 
     def _declared_dim(self, unit: ast.UnitDecl | None):
@@ -596,13 +634,19 @@ class Elaborator:
                         self.fail(f"unit mismatch: parameter '{st.name}' of '{scope.comp.name}' is in "
                                   f"{_fmt_dim(ddim)} but the argument is in {_fmt_dim(dim)}", span)
                 val, dim = self._check_unit("parameter", st.name, st.unit, val, dim, span)
-            self._declare_value(scope.values, st.name, self._make_param(path, val, st, dim, span),
+            self._declare_value(scope.values, st.name,
+                                self._make_param(path, val, st, dim, span,
+                                                 bound=ov is None and bound is not None),
                                 st.span, scope)
         except _Fail:
             scope.values.maps[0].setdefault(st.name, (POISON, None))
             raise
 
-    def _make_param(self, path: str, val, st: ast.Param, dim, span):
+    def _make_param(self, path: str, val, st: ast.Param, dim, span, bound: bool = False):
+        if bound and isinstance(val, sp.Basic) and not isinstance(val, sp.MatrixBase) and val.free_symbols:
+            # an argument written with the parent's parameters (``EJS_F e(m = m)``) stays
+            # an expression of them, so overriding the parent's parameter reaches it too
+            return (val, dim)
         if isinstance(val, sp.MatrixBase):
             if val.free_symbols - set(self.param_values):
                 return (val, dim)
@@ -727,10 +771,10 @@ class Elaborator:
             self.elems[path] = el
 
     def _make_element(self, st: ast.Decl, kind: str, name: str, path: str, scope: Scope) -> FElem:
-        if st.args is not None:
-            self.fail(f"an element takes a value ('{st.kind} {name} = ...'), not arguments", st.span)
         domain, tdim = self.port_type(st.type, scope)
         el = FElem(path, kind, st.span, domain=domain)
+        if st.args is not None:
+            el.options = self._element_options(st, kind, name, scope)
         if kind in ("0", "1"):
             if st.value is not None or st.law is not None:
                 self.fail(f"a {kind}-junction takes no value", st.value.span if st.value else st.span)
@@ -809,6 +853,29 @@ class Elaborator:
                 self.used_initial.add(path)
                 el.init = self.initial_override[path]
         return el
+
+    def _element_options(self, st: ast.Decl, kind: str, name: str, scope: Scope) -> dict:
+        """Options of an element, written as arguments: ``MTF r(orthogonal = 1) = R``."""
+        opts: dict = {}
+        for a in st.args:
+            allowed = ELEMENT_OPTIONS.get(a.name)
+            if allowed is None or kind not in allowed[0]:
+                known = [k for k, (kinds, _) in ELEMENT_OPTIONS.items() if kind in kinds]
+                what = f" (options of {st.kind}: {', '.join(known)})" if known else \
+                    f" ({st.kind} takes no options)"
+                self.fail(f"unknown option '{a.name}' of {st.kind} '{name}'{_did_you_mean(a.name, known)}"
+                          f"{what}", a.span)
+            if a.name in opts:
+                self.fail(f"option '{a.name}' given twice", a.span)
+            words = allowed[1]
+            if words:
+                if not isinstance(a.expr, ast.Name) or a.expr.name not in words:
+                    self.fail(f"option '{a.name}' is one of {', '.join(words)}", a.expr.span)
+                opts[a.name] = a.expr.name
+            else:
+                v = self.const(a.expr, scope)
+                opts[a.name] = bool(v != 0)
+        return opts
 
     def _law(self, el: FElem, st: ast.Decl, scope: Scope) -> None:
         forms = {"C": {"e": "q"}, "I": {"f": "p"}, "R": {"e": "f", "f": "e"}}[el.kind]
@@ -1015,6 +1082,35 @@ class Elaborator:
                                 name, (ph, self._declared_dim(st.unit)), st.name.span, scope)
         except _Fail:
             scope.values.maps[0].setdefault(name, (POISON, None))
+            raise
+
+    def st_Signal(self, st: ast.Signal, scope: Scope, args) -> None:
+        name = self.inst_name(st.name, scope)
+        path = scope.prefix + name
+        # declared in the component's own layer, so it outlives the loop that made it
+        layer = scope.values.maps[-2] if len(scope.values.maps) > 1 else scope.values
+        try:
+            v, d = self.eval(st.expr, scope)
+            v = self._to_sympy(v, st.expr.span)
+            if st.unit is not None and isinstance(d, Dimension) and d != Dimension(st.unit.dim):
+                self.fail(f"unit mismatch: signal '{name}' is declared [{st.unit.text}] but the value "
+                          f"is in {_fmt_dim(d)}", st.expr.span)
+            if isinstance(v, sp.MatrixBase) and v.shape == (1, 1):
+                v = v[0, 0]
+            if isinstance(v, sp.MatrixBase):
+                r, c = v.shape
+                ph = sp.Matrix(r, c, [self._placeholder(f"sig {path}[{i},{j}]")
+                                      for i in range(r) for j in range(c)])
+            else:
+                ph = self._placeholder(f"sig {path}")
+            if path in self.signal_defs or path in self.integrators or path in self.elems:
+                self.fail(f"duplicate name '{name}'", st.name.span)
+            unit = st.unit.text if st.unit is not None else None
+            self.signal_defs[path] = (v, ph, unit, st.doc, st.span)
+            dim = self._declared_dim(st.unit) if st.unit is not None else (d if isinstance(d, Dimension) else None)
+            self._declare_value(layer, name, (ph, dim), st.name.span, scope)
+        except _Fail:
+            layer.setdefault(name, (POISON, None))
             raise
 
     def st_Output(self, st: ast.Output, scope: Scope, args) -> None:
@@ -1505,7 +1601,7 @@ class Elaborator:
         kinds = {"Se": model.Se, "Sf": model.Sf}
         for el in self.elems.values():
             try:
-                kw = {"span": el.span}
+                kw = {"span": el.span, **el.options}
                 if el.domain is not None:
                     kw["domain"] = el.domain
                 if el.kind in ("0", "1"):
@@ -1583,6 +1679,18 @@ class Elaborator:
             if isinstance(x, list):
                 return [fix(v) for v in x]
             return x
+        # named signals, in declaration order (each may use the earlier ones)
+        for path, (expr, ph, unit, doc, sp_) in self.signal_defs.items():
+            try:
+                syms = model.define(path, fix(expr), span=sp_)
+            except BondGraphError as e:
+                self.diags.extend(_respan(e, sp_))
+                continue
+            if isinstance(ph, sp.MatrixBase):
+                for a, b in zip(ph, syms):
+                    self.placeholders[a] = b
+            else:
+                self.placeholders[ph] = syms
         for it in model.integrators.values():
             it.expr = fix(it.expr)
         for el in model.elements.values():
@@ -1596,7 +1704,8 @@ class Elaborator:
                 self.diags.extend(_respan(e, sp_))
         leftover = set()
         for obj in [el.value for el in model.elements.values() if el.value is not None] + \
-                   [it.expr for it in model.integrators.values()] + [o.expr for o in model.outputs.values()]:
+                   [it.expr for it in model.integrators.values()] + [o.expr for o in model.outputs.values()] + \
+                   [d[1] for d in model.definitions.values()]:
             if isinstance(obj, (sp.Basic, sp.MatrixBase)):
                 leftover |= {s for s in obj.free_symbols if s.name.startswith("\u27ea")}
         if leftover and not self.diags:
@@ -1685,9 +1794,13 @@ def _choose_top(ctx: FileCtx, top: str | None, elab: Elaborator) -> ast.Componen
 
 
 def elaborate(text: str, filename: str, path: Path | None = None, *, params: dict | None = None,
-              initial: dict | None = None, top: str | None = None) -> Model:
-    """Elaborate source text (of the file at ``path``, if any) into a :class:`Model`."""
-    elab = Elaborator(params, initial)
+              initial: dict | None = None, top: str | None = None, data: dict | None = None) -> Model:
+    """Elaborate source text (of the file at ``path``, if any) into a :class:`Model`.
+
+    ``data`` maps the name of a ``data`` statement to a table (dict) or a JSON file
+    path used instead of the file the statement names.
+    """
+    elab = Elaborator(params, initial, data)
     try:
         ctx = elab.load_text(text, filename, path)
         if elab.syntax:
@@ -1703,6 +1816,9 @@ def elaborate(text: str, filename: str, path: Path | None = None, *, params: dic
             for k in elab.params_override:
                 if k not in elab.used_params:
                     elab.error(f"unknown parameter '{k}'{_did_you_mean(k, list(elab.params))}", None)
+            for k in elab.data_override:
+                if k not in elab.used_data:
+                    elab.error(f"unknown data table '{k}' (no 'data {k} = ...' statement was elaborated)", None)
             for k in elab.initial_override:
                 if k not in elab.used_initial:
                     states = [n for n, e in elab.elems.items() if e.kind in ('C', 'I')] + list(elab.integrators)

@@ -32,7 +32,7 @@ GRAMMAR_PATH = Path(__file__).resolve().parent.parent / "grammar" / "bg.lark"
 
 #: words that cannot be used as names
 RESERVED = {"import", "data", "component", "model", "param", "input", "let", "port",
-            "integrate", "output", "for", "in", "init", "fixed"}
+            "integrate", "signal", "output", "for", "in", "init", "fixed"}
 
 MAX_ERRORS = 20
 
@@ -561,6 +561,13 @@ class _ToAst(Transformer):
         init = next((c.expr for c in ch if isinstance(c, _Init)), None)
         expr = [c for c in ch[1:] if isinstance(c, ast.Expr)][0]
         return ast.Integrate(ch[0], unit, expr, init, span=self._sp(meta))
+
+    @v_args(meta=True)
+    def signal_stmt(self, meta, ch):
+        unit = next((c for c in ch if isinstance(c, ast.UnitDecl)), None)
+        doc = next((c.text for c in ch if isinstance(c, _Doc)), None)
+        expr = [c for c in ch[1:] if isinstance(c, ast.Expr)][0]
+        return ast.Signal(ch[0], unit, expr, doc, span=self._sp(meta))
 
     @v_args(meta=True)
     def output_stmt(self, meta, ch):
