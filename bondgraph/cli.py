@@ -619,57 +619,17 @@ def cmd_draw(args, progress: Progress) -> int:
 
 
 def _fmu_builder():
-    """An exporter from an EquationSystem to an FMU.
-
-    Prefers ``bondgraph.export.export_fmu`` when the export package offers
-    one; otherwise wires :func:`bondgraph.codegen.c.generate_c` and an
-    :class:`~bondgraph.export.FmuDescription` built from the system into
-    :func:`bondgraph.export.build_fmu` (:func:`_export_fmu`).  None when the
-    export package is missing.
-    """
+    """``bondgraph.export.export_fmu`` (EquationSystem → .fmu), or None when it is missing."""
     import importlib.util
 
     try:
-        if importlib.util.find_spec("bondgraph.export.fmu") is None:
+        if importlib.util.find_spec("bondgraph.export") is None:
             return None
     except (ImportError, ValueError):
         return None
     from . import export
 
-    return getattr(export, "export_fmu", None) or _export_fmu
-
-
-def fmu_description(system):
-    """An :class:`~bondgraph.export.FmuDescription` of ``system`` (names and order as in the model C)."""
-    from .export import FmuDescription, FmuInput, FmuOutput, FmuParameter, FmuState
-    from .export.description import parse_unit as fmu_unit
-
-    def unit(u):
-        return u if u and fmu_unit(u) is not None else ""
-
-    x0 = system.initial_state()
-    states = [FmuState(s.name, unit(s.unit), float(x0[k]), f"{s.kind} of {s.element}" if s.element else s.kind)
-              for k, s in enumerate(system.states)]
-    return FmuDescription(
-        model_name=system.name,
-        states=states,
-        inputs=[FmuInput(n, unit(u), float(d)) for n, _s, d, u in system.inputs],
-        outputs=[FmuOutput(n, unit(u)) for n, _e, u in system.outputs],
-        parameters=[FmuParameter(n, unit(u), float(v)) for n, _s, v, u in system.parameters],
-        has_mass_matrix=bool(system.has_mass_matrix),
-        description=f"bond-graph model {system.name}",
-    )
-
-
-def _export_fmu(system, out_path, fmi_types=("ModelExchange", "CoSimulation"), progress=None):
-    """Generate the model C of ``system`` and package it with :func:`bondgraph.export.build_fmu`."""
-    from .codegen.c import generate_c
-    from .export import build_fmu
-
-    desc = fmu_description(system)
-    source = generate_c(system, model_id=desc.identifier)
-    fmi_type = "both" if len(fmi_types) == 2 else fmi_types[0]
-    return build_fmu(source, desc, out_path, fmi_type=fmi_type, overwrite=True, progress=progress)
+    return getattr(export, "export_fmu", None)
 
 
 def cmd_export_fmu(args, progress: Progress) -> int:
@@ -686,12 +646,13 @@ def cmd_export_fmu(args, progress: Progress) -> int:
     fmi_types = {"me": ["ModelExchange"], "cs": ["CoSimulation"], "both": ["ModelExchange", "CoSimulation"]}
     with progress.step("building the FMU"):
         _call_exporter(exporter, system, out, fmi_types[args.fmi_type],
-                       None if progress.quiet else progress.note, overwrite=args.force)
+                       None if progress.quiet else progress.note, overwrite=args.force,
+                       solver={"solver": args.cs_solver, "rtol": args.rtol, "atol": args.atol})
     progress.note(f"wrote {out}")
     return EXIT_OK
 
 
-def _call_exporter(exporter, system, out, fmi_types, note, overwrite=False):
+def _call_exporter(exporter, system, out, fmi_types, note, overwrite=False, solver=None):
     """Call ``exporter(system, out, ...)`` with the keyword arguments it accepts."""
     import inspect
 
@@ -705,6 +666,9 @@ def _call_exporter(exporter, system, out, fmi_types, note, overwrite=False):
         kw["overwrite"] = overwrite  # an existing FMU is replaced only with --force
     if "progress" in names and note is not None:
         kw["progress"] = note
+    for key, value in (solver or {}).items():
+        if value is not None and key in names:
+            kw[key] = value
     return exporter(system, str(out), **kw)
 
 
@@ -849,6 +813,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--param", action="append", metavar="NAME=VALUE",
                    help="parameter start value in the FMU (units allowed); repeatable")
     p.add_argument("--force", action="store_true", help="replace OUT.fmu if it exists already")
+    p.add_argument("--cs-solver", choices=("dopri5", "rodas4"),
+                   help="default embedded Co-Simulation solver: Dormand-Prince 5(4) (default) or stiff RODAS4")
+    p.add_argument("--rtol", type=float, metavar="R", help="default relative tolerance of the CS solver")
+    p.add_argument("--atol", type=float, metavar="A", help="default absolute tolerance of the CS solver")
     p.set_defaults(func=cmd_export_fmu)
 
     p = sub.add_parser(
