@@ -13,6 +13,13 @@ Build a model in code with :class:`Model`, or load a ``.bg`` file with
 """
 from __future__ import annotations
 
+import os as _os
+
+# sympy's expression cache (default 1000 entries) thrashes on models with
+# thousands of equations, which makes derivation time grow faster than the
+# model; a larger cache keeps it linear.  Only effective before sympy loads.
+_os.environ.setdefault("SYMPY_CACHE_SIZE", "200000")
+
 from .causality import CausalGraph, assign_causality
 from .equations import EquationSystem, compile_model, derive_equations
 from .errors import (BgSyntaxError, BondGraphError, CausalityError, Diagnostic, ElaborationError,

@@ -84,23 +84,71 @@ class Block:
     """A strongly connected set of equations solved together.
 
     ``tears`` are guessed; ``inner`` computes the other block variables from
-    them; ``residuals`` must vanish; ``jacobian`` holds assignments of
-    d(var)/d(tear_k) and ``jac_entries[i][k]`` the expression of
-    d(residual_i)/d(tear_k).  ``linear`` means the residuals are affine in the
-    tears (one Newton step from zero is exact).
+    them; ``residuals`` must vanish.  ``partials[i]`` lists ``(a, d inner[i] /
+    d a)`` for the block variables ``a`` that inner assignment ``i`` uses, and
+    ``res_partials[j]`` the same for residual ``j``: generated code propagates
+    tangents with them (forward mode) to get the Newton matrix, so no large
+    symbolic Jacobian is ever built.  ``masks`` give the structural sparsity of
+    each variable's tangent (bit k = depends on tear k).  ``linear`` means the
+    residuals are affine in the tears (one Newton step from zero is exact).
     """
 
     tears: list
     inner: list  # list[Assign]
     residuals: list  # list[sp.Expr]
-    jacobian: list  # list[Assign]
-    jac_entries: list  # list[dict[int, sp.Expr]]
+    partials: list  # list[list[(Symbol, Expr)]], aligned with inner
+    res_partials: list  # list[list[(Symbol, Expr)]], aligned with residuals
+    masks: dict  # Symbol -> int bitmask over tears
+    res_masks: list  # int bitmask per residual
     linear: bool
     origins: list = field(default_factory=list)
+    _symbolic: tuple | None = None
 
     @property
     def size(self) -> int:
         return len(self.tears)
+
+    def _symbolic_jacobian(self) -> tuple:
+        """Symbolic d(var)/d(tear) assignments and d(residual_i)/d(tear_k) entries (built on demand)."""
+        if self._symbolic is None:
+            index = {tv: k for k, tv in enumerate(self.tears)}
+            coef: dict = {tv: {k: sp.Integer(1)} for tv, k in index.items()}
+            jac: list = []
+
+            def combine(parts):
+                out: dict = {}
+                for a, d in parts:
+                    for k, c in coef.get(a, {}).items():
+                        out[k] = out.get(k, 0) + d * c
+                return out
+
+            for a, parts in zip(self.inner, self.partials):
+                dd = {}
+                for k, c in combine(parts).items():
+                    c = sp.sympify(c)
+                    if c == 0:
+                        continue
+                    if c.is_Symbol or c.is_Number:
+                        dd[k] = c
+                    else:
+                        sym = sp.Symbol(f"d({a.symbol.name})/d({self.tears[k].name})", real=True)
+                        jac.append(Assign(sym, c, a.origin))
+                        dd[k] = sym
+                coef[a.symbol] = dd
+            entries = []
+            for parts in self.res_partials:
+                row = {k: sp.sympify(c) for k, c in combine(parts).items()}
+                entries.append({k: c for k, c in row.items() if c != 0})
+            self._symbolic = (jac, entries)
+        return self._symbolic
+
+    @property
+    def jacobian(self) -> list:
+        return self._symbolic_jacobian()[0]
+
+    @property
+    def jac_entries(self) -> list:
+        return self._symbolic_jacobian()[1]
 
 
 @dataclass(eq=False)
@@ -198,13 +246,10 @@ class EquationSystem:
                 defined = set(st.tears) | {a.symbol for a in st.inner}
                 if defined & need:
                     keep.append(st)
-                    for a in st.inner + st.jacobian:
+                    for a in st.inner:
                         need |= a.expr.free_symbols
                     for r in st.residuals:
                         need |= r.free_symbols
-                    for row in st.jac_entries:
-                        for e in row.values():
-                            need |= e.free_symbols
         keep.reverse()
         return keep
 
@@ -625,58 +670,43 @@ def make_block(sub: nx.DiGraph, eqs: list[Equation], owners: dict) -> Block:
             rest.remove_node(best)
     order = list(nx.topological_sort(rest))
     inner = [Assign(v, mem[v].expr, mem[v].origin) for v in order]
-    index = {tv: k for k, tv in enumerate(tears)}
     in_block = set(mem)
-    # forward propagation of d(var)/d(tear)
-    coef: dict = {tv: {k: sp.Integer(1)} for tv, k in index.items()}
-    jac: list[Assign] = []
+    masks: dict = {tv: 1 << k for k, tv in enumerate(tears)}
     linear = True
 
-    def coeffs_of(expr: sp.Expr) -> dict:
+    def local_partials(expr: sp.Expr) -> tuple[list, int]:
         nonlocal linear
-        out: dict = {}
-        for a in expr.free_symbols & in_block:
+        parts = []
+        mask = 0
+        for a in sorted(expr.free_symbols & in_block, key=lambda s: s.name):
             d = sp.diff(expr, a)
             if d == 0:
                 continue
             if d.free_symbols & in_block:
                 linear = False
-            for k, c in coef.get(a, {}).items():
-                out[k] = out.get(k, 0) + d * c
-        return out
+            parts.append((a, d))
+            mask |= masks.get(a, 0)
+        return parts, mask
 
+    partials = []
     for a in inner:
-        cs = coeffs_of(a.expr)
-        dd = {}
-        for k, c in cs.items():
-            c = sp.sympify(c)
-            if c == 0:
-                continue
-            if c.is_Symbol or c.is_Number:
-                dd[k] = c
-            else:
-                s = sp.Symbol(f"d({a.symbol.name})/d({tears[k].name})", real=True)
-                jac.append(Assign(s, c, a.origin))
-                dd[k] = s
-        coef[a.symbol] = dd
-    residuals = []
-    entries = []
+        parts, mask = local_partials(a.expr)
+        partials.append(parts)
+        masks[a.symbol] = mask
+    residuals, res_partials, res_masks = [], [], []
     for tv in tears:
         eq = mem[tv]
-        if eq.kind == "assign":
-            r = tv - eq.expr
-        else:
-            r = eq.expr
+        r = tv - eq.expr if eq.kind == "assign" else eq.expr
+        parts, mask = local_partials(r)
         residuals.append(r)
-        row = {k: sp.sympify(c) for k, c in coeffs_of(r).items()}
-        entries.append({k: c for k, c in row.items() if c != 0})
-    for i, row in enumerate(entries):
-        if not row:
-            origin = mem[tears[i]].origin
+        res_partials.append(parts)
+        res_masks.append(mask)
+        if mask == 0:
             raise EquationError(
-                f"structurally singular equations at '{origin}': '{tears[i]}' cannot be determined "
+                f"structurally singular equations at '{eq.origin}': '{tv}' cannot be determined "
                 "(e.g. a junction with no inertia or compliance to fix its flow or effort)")
-    return Block(tears, inner, residuals, jac, entries, linear, sorted({eq.origin for eq in eqs}))
+    return Block(tears, inner, residuals, partials, res_partials, masks, res_masks, linear,
+                 sorted({eq.origin for eq in eqs}))
 
 
 def check_structure(sysm: EquationSystem) -> None:

@@ -43,6 +43,7 @@ from sympy.printing.c import C99CodePrinter, get_math_macros
 from ..equations import Assign, Block, EquationSystem
 from ..errors import SimulationError
 from ..model import t as TIME
+from .python import emit_tangents
 from .jacobian import BlockSensitivity, jacobian_program, ordered_jacobian
 from .layout import Layout
 
@@ -225,17 +226,15 @@ class _Emitter:
         nm, L = self.nm, self.lines
         n = b.size
         bid = self.block_id[id(b)]
-        jac = ordered_jacobian(b)
         kind = "linear" if b.linear else "nonlinear"
         L.append(f"{ind}/* block {bid}: {kind}, {n} tear(s); {_comment(', '.join(b.origins[:6]))} */")
         tn = [nm.new(tv) for tv in b.tears]
         self.declare(tn, ind, zero=True)
-        self.declare([nm.new(a.symbol) for a in b.inner + jac], ind)
+        self.declare([nm.new(a.symbol) for a in b.inner], ind)
         L.append(f"{ind}{{")
         ii = ind + "    "
         L.extend(self.matrices(n, 1, ii))
         body = [f"{nm.names[a.symbol]} = {nm.expr(a.expr)};" for a in b.inner]
-        jl = [f"{nm.names[a.symbol]} = {nm.expr(a.expr)};" for a in jac]
         res = [nm.expr(r) for r in b.residuals]
         if b.linear:
             li = ii
@@ -243,11 +242,16 @@ class _Emitter:
             L.append(f"{ii}int ok_ = 0;")
             L.append(f"{ii}for (int it_ = 0; it_ < 60; ++it_) {{")
             li = ii + "    "
-        for s in body + jl:
+        for s in body:
             L.append(li + s)
         for i, r in enumerate(res):
             L.append(f"{li}r_[{i}] = {r};")
-        self.fill(b, "J0_", li)
+        # Newton matrix by forward-mode tangents (code size ~ structural nonzeros)
+        rows = emit_tangents(b, nm.expr, lambda lhs, rhs: L.append(f"{li}const double {lhs} = {rhs};"))
+        L.append(f"{li}for (int i_ = 0; i_ < {n * n}; ++i_) J0_[i_] = 0.0;")
+        for i, row in enumerate(rows):
+            for k, c in row:
+                L.append(f"{li}J0_[{i * n + k}] = {c};")
         self.solve(b, "J0_", li)
         for k, x in enumerate(tn):
             L.append(f"{li}{x} -= r_[{k}];")
@@ -274,7 +278,7 @@ class _Emitter:
         L.append(f"{ind}{{ /* sensitivities of block {self.block_id[id(b)]} */")
         ii = ind + "    "
         for a in ordered_jacobian(b):  # J at the solved point
-            L.append(f"{ii}{nm.names[a.symbol]} = {nm.expr(a.expr)};")
+            self.define(nm.new(a.symbol), nm.expr(a.expr), ii)
         for a in s.explicit:
             self.define(nm.new(a.symbol), nm.expr(a.expr), ii)
         L.extend(self.matrices(n, 2, ii))
@@ -385,7 +389,40 @@ def _check_flushed(em: _Emitter, where: str) -> None:
         raise SimulationError(f"internal error: {where} never computes {missing}")
 
 
-def generate_c(system: EquationSystem, *, model_id: str = "model") -> str:
+_FD_JACOBIAN = """int bg_jacobian(double t, const double *x, const double *u, const double *p,
+                double *dfdx, double *dfdu, double *dydx, double *dydu, double *work)
+{{
+    /* central differences: this file was generated without the symbolic Jacobian */
+    const int nx = {nx}, nu = {nu}, ny = {ny};
+    double *xx = work + {w}, *uu = xx + nx + 1, *f1 = uu + nu + 1, *f2 = f1 + nx + 1;
+    double *y1 = f2 + nx + 1, *y2 = y1 + ny + 1;
+    int rc;
+    for (int i = 0; i < nx; ++i) xx[i] = x[i];
+    for (int i = 0; i < nu; ++i) uu[i] = u[i];
+    for (int j = 0; j < nx + nu; ++j) {{
+        double *z = j < nx ? &xx[j] : &uu[j - nx];
+        const double z0 = *z, h = 1e-6 * (1.0 + fabs(z0));
+        *z = z0 + h;
+        if ((rc = bg_derivatives(t, xx, uu, p, f1, work))) {{ *z = z0; return rc; }}
+        if ((rc = bg_outputs(t, xx, uu, p, y1, work))) {{ *z = z0; return rc; }}
+        *z = z0 - h;
+        if ((rc = bg_derivatives(t, xx, uu, p, f2, work))) {{ *z = z0; return rc; }}
+        if ((rc = bg_outputs(t, xx, uu, p, y2, work))) {{ *z = z0; return rc; }}
+        *z = z0;
+        for (int i = 0; i < nx; ++i) {{
+            double d = (f1[i] - f2[i]) / (2.0 * h);
+            if (j < nx) {{ if (dfdx) dfdx[i * nx + j] = d; }} else if (dfdu) dfdu[i * nu + j - nx] = d;
+        }}
+        for (int i = 0; i < ny; ++i) {{
+            double d = (y1[i] - y2[i]) / (2.0 * h);
+            if (j < nx) {{ if (dydx) dydx[i * nx + j] = d; }} else if (dydu) dydu[i * nu + j - nx] = d;
+        }}
+    }}
+    return BG_OK;
+}}"""
+
+
+def generate_c(system: EquationSystem, *, model_id: str = "model", jacobian: bool = True) -> str:
     """One self-contained C file defining every symbol of ``bg_model.h``.
 
     Parameters
@@ -420,6 +457,25 @@ def generate_c(system: EquationSystem, *, model_id: str = "model") -> str:
         for k, o in enumerate(layout.outputs):
             em.sink(o, f"y[{k}] = {{0}};")
         return [], []
+
+    if not jacobian:
+        for name, outs, steps, setup in (
+                ("bg_derivatives", ("dx",), system.derivative_program(), der_setup),
+                ("bg_outputs", ("y",), system.output_program(), out_setup)):
+            text, need = _function(system, layout, name, outs, steps, setup, voff)
+            fns.append(text)
+            work = max(work, need)
+        fns.append(_FD_JACOBIAN.format(nx=nx, nu=nu, ny=ny, w=work))
+        work += 3 * nx + nu + 2 * ny + 8
+        return _HEAD.format(
+            name=_comment(f"{system.name} ({model_id})"), macros=_macro_defines(), sing=_SINGULAR,
+            nx=nx, nu=nu, ny=ny, np=len(layout.params), work=work,
+            states=_names(system.state_names), inputs=_names(system.input_names),
+            outputs=_names(system.output_names), params=_names(system.parameter_names),
+            pdef=_doubles(v for _, _, v, _ in system.parameters),
+            udef=_doubles(i[2] for i in system.inputs),
+            x0=_doubles(system.initial_state()),
+        ) + "\n" + "\n\n".join(fns) + "\n"
 
     # --- jacobian: zero the requested matrices, store every entry once it is known
     jp = jacobian_program(system)
@@ -652,11 +708,20 @@ class CModel:
 def _count_statements(system: EquationSystem) -> int:
     n = 0
     for st in system.program:
-        n += 1 if isinstance(st, Assign) else len(st.inner) * 2 + len(st.jacobian)
+        if isinstance(st, Assign):
+            n += 1
+        else:
+            n += len(st.inner) * 2 + sum(bin(m).count("1") for m in st.masks.values())
     return n
 
 
-def compile_c_model(system: EquationSystem, *, progress: Callable[[str], None] | None = None) -> CModel:
+def _want_symbolic_jacobian(system: EquationSystem) -> bool:
+    """The symbolic Jacobian costs O(states x program) to derive; use it for small models."""
+    return len(system.states) <= 32 and all(b.size <= 16 for b in system.blocks)
+
+
+def compile_c_model(system: EquationSystem, *, progress: Callable[[str], None] | None = None,
+                    jacobian: bool | None = None) -> CModel:
     """Generate, compile (or reuse from the cache) and load the C model.
 
     Raises
@@ -666,7 +731,9 @@ def compile_c_model(system: EquationSystem, *, progress: Callable[[str], None] |
     SimulationError
         The generated code does not compile (a bug: gcc's messages are included).
     """
-    source = generate_c(system)
+    if jacobian is None:
+        jacobian = _want_symbolic_jacobian(system)
+    source = generate_c(system, jacobian=jacobian)
     so = _compile(source, _count_statements(system), progress)
     try:
         return CModel(system, so, source)

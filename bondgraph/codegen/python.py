@@ -71,25 +71,84 @@ def _emit_program(program: list, nm: _Namer, lines: list[str], indent: str = "  
             _emit_block(st, nm, lines, indent)
 
 
+def _bits(mask: int):
+    k = 0
+    while mask:
+        if mask & 1:
+            yield k
+        mask >>= 1
+        k += 1
+
+
+def emit_tangents(b: Block, expr, emit) -> list[list[tuple[int, str]]]:
+    """Forward-mode tangent code of a block, shared by the Python and C printers.
+
+    ``expr(e)`` prints an expression and ``emit(lhs, rhs)`` writes one
+    assignment to a new local.  Tangent k of the i-th inner variable is the
+    local ``_g<i>_<k>``; a tear's tangent is the unit vector.  Returns, per
+    residual, the (column, expression) entries of the Newton matrix.
+    """
+    index = {tv: k for k, tv in enumerate(b.tears)}
+    local = {a.symbol: i for i, a in enumerate(b.inner)}
+    counter = [0]
+
+    def term(a, d_name: str, k: int):
+        j = index.get(a)
+        if j is not None:
+            return d_name if j == k else None
+        if (b.masks.get(a, 0) >> k) & 1:
+            return f"{d_name}*_g{local[a]}_{k}"
+        return None
+
+    def partial_names(parts):
+        out = []
+        for a, d in parts:
+            if d.is_Number:
+                out.append((a, expr(d)))
+            else:
+                counter[0] += 1
+                pn = f"_pd{counter[0]}"
+                emit(pn, expr(d))
+                out.append((a, pn))
+        return out
+
+    for i, (a, parts) in enumerate(zip(b.inner, b.partials)):
+        pn = partial_names(parts)
+        for k in _bits(b.masks[a.symbol]):
+            terms = [t for t in (term(x, d, k) for x, d in pn) if t is not None]
+            emit(f"_g{i}_{k}", " + ".join(terms) if terms else "0.0")
+    rows = []
+    for parts, mask in zip(b.res_partials, b.res_masks):
+        pn = partial_names(parts)
+        row = []
+        for k in _bits(mask):
+            terms = [t for t in (term(x, d, k) for x, d in pn) if t is not None]
+            if terms:
+                row.append((k, " + ".join(terms)))
+        rows.append(row)
+    return rows
+
+
 def _emit_block(b: Block, nm: _Namer, lines: list[str], indent: str) -> None:
     n = b.size
     tnames = [nm.new(tv) for tv in b.tears]
     for tn in tnames:
         lines.append(f"{indent}{tn} = 0.0")
-    body = []
     for a in b.inner:
-        body.append(f"{nm.new(a.symbol)} = {nm.expr(a.expr)}")
-    jac = [f"{nm.new(a.symbol)} = {nm.expr(a.expr)}" for a in b.jacobian]
+        nm.new(a.symbol)
+    body = [f"{nm.names[a.symbol]} = {nm.expr(a.expr)}" for a in b.inner]
     res = [nm.expr(r) for r in b.residuals]
-    ent = [[(k, nm.expr(c)) for k, c in row.items()] for row in b.jac_entries]
     iters = 1 if b.linear else 60
     lines.append(f"{indent}for _it in range({iters}):")
     ii = indent + "    "
-    for s in body + jac:
-        lines.append(ii + s)
+    for st in body:
+        lines.append(ii + st)
     lines.append(f"{ii}_r = np.array([{', '.join(res)}])")
+    tangent_lines: list[str] = []
+    rows = emit_tangents(b, nm.expr, lambda lhs, rhs: tangent_lines.append(f"{ii}{lhs} = {rhs}"))
+    lines.extend(tangent_lines)
     lines.append(f"{ii}_J = np.zeros(({n}, {n}))")
-    for i, row in enumerate(ent):
+    for i, row in enumerate(rows):
         for k, c in row:
             lines.append(f"{ii}_J[{i}, {k}] = {c}")
     lines.append(f"{ii}try:")
@@ -103,8 +162,8 @@ def _emit_block(b: Block, nm: _Namer, lines: list[str], indent: str) -> None:
         lines.append(f"{ii}    break")
         lines.append(f"{indent}else:")
         lines.append(f"{indent}    raise _NoConvergence({b.origins[:4]!r})")
-    for s in body:
-        lines.append(indent + s)
+    for st in body:
+        lines.append(indent + st)
 
 
 def _emit_implicit(program: list, nm: _Namer, lines: list[str], ders: set) -> list[tuple]:
