@@ -253,6 +253,56 @@ class EquationSystem:
         keep.reverse()
         return keep
 
+    def dependencies(self) -> tuple[list[int], list[int]]:
+        """Structural dependencies as bitmasks over ``states + inputs``.
+
+        Returns ``(per_state, per_output)``: bit ``j < nx`` means the
+        derivative (or output) depends on state ``j``; bit ``nx + k`` on input
+        ``k``.  Every variable of an algebraic loop depends on everything the
+        loop reads.
+        """
+        nx = len(self.states)
+        mask: dict = {s.symbol: 1 << j for j, s in enumerate(self.states)}
+        for k, (_n, sym, _d, _u) in enumerate(self.inputs):
+            mask[sym] = 1 << (nx + k)
+
+        def of(expr) -> int:
+            m = 0
+            for a in expr.free_symbols:
+                m |= mask.get(a, 0)
+            return m
+
+        for st in self.program:
+            if isinstance(st, Assign):
+                mask[st.symbol] = of(st.expr)
+            else:
+                defined = list(st.tears) + [a.symbol for a in st.inner]
+                for v in defined:
+                    mask[v] = 0
+                m = 0
+                for a in st.inner:
+                    m |= of(a.expr)
+                for r in st.residuals:
+                    m |= of(r)
+                for v in defined:
+                    mask[v] = m
+        per_state = [mask.get(s.derivative, 0) for s in self.states]
+        per_out = [mask.get(sp.Symbol(f"out:{n}", real=True), 0) for n in self.output_names]
+        return per_state, per_out
+
+    def jacobian_sparsity(self):
+        """Boolean (nx, nx) structure of d der(x) / dx, for sparse stiff solvers."""
+        import numpy as np
+
+        nx = len(self.states)
+        per_state, _ = self.dependencies()
+        S = np.zeros((nx, nx), dtype=bool)
+        for i, m in enumerate(per_state):
+            for j in range(nx):
+                if (m >> j) & 1:
+                    S[i, j] = True
+        return S
+
     def derivative_program(self) -> list:
         return self.pruned([s.derivative for s in self.states])
 

@@ -261,6 +261,8 @@ def simulate(system: EquationSystem, stop: float, *, start: float = 0.0, step: f
             t_eval = np.append(t_eval, stop)
         t_eval[-1] = min(t_eval[-1], stop)
     kw = dict(method=opts.method, rtol=opts.rtol, atol=opts.atol, t_eval=t_eval, max_step=opts.max_step)
+    if opts.method in ("BDF", "Radau") and len(x0) > 16:
+        kw["jac_sparsity"] = system.jacobian_sparsity()  # few evaluations per Jacobian
     if opts.first_step:
         kw["first_step"] = opts.first_step
     wall = _time.perf_counter()

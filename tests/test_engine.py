@@ -352,3 +352,50 @@ def test_higher_index_model_is_refused_with_a_clear_error():
     with pytest.raises(BondGraphError) as e:
         compile_model(m)
     assert "derivative" in str(e.value)
+
+
+# ------------------------------------------------- laws, inputs, results
+def test_nonlinear_spring_law_matches_direct_ode():
+    from scipy.integrate import solve_ivp
+
+    k, mass = 4.0, 0.5
+    m = Model("duffing")
+    j = m.junction1("j")
+    m.bond(j, m.I("mass", mass, initial=0.3))
+    m.bond(j, m.C("spring", law=lambda q: k * q ** 3, initial=0.2))
+    system = compile_model(m)
+    res = simulate(system, 3.0, step=0.01, options=TIGHT, backend="numpy")
+    # the same physics written by hand: dp = -k q^3, dq = p / m
+    ref = solve_ivp(lambda t, y: [-k * y[1] ** 3, y[0] / mass], (0, 3), [0.3, 0.2], t_eval=res.time,
+                    rtol=1e-12, atol=1e-13)
+    assert np.max(np.abs(res["mass.p"] - ref.y[0])) < 1e-9
+    assert np.max(np.abs(res["spring.q"] - ref.y[1])) < 1e-9
+
+
+def test_sampled_input_table_is_interpolated_and_csv_has_named_columns(tmp_path):
+    system = compile_model(rlc_model(R=2.0, L=1.0, C=1e9))  # a huge C: an RL circuit
+    tt = np.linspace(0, 4, 9)
+    res = simulate(system, 4.0, step=0.01, inputs={"U": (tt, tt)}, options=TIGHT, backend="numpy")
+    # L di/dt + R i = t  ->  i = t/R - L/R^2 (1 - exp(-R t / L))
+    t = res.time
+    i_exact = t / 2.0 - 0.25 * (1 - np.exp(-2.0 * t))
+    assert np.max(np.abs(res["i"] - i_exact)) < 1e-6
+    path = tmp_path / "out.csv"
+    res.to_csv(path)
+    header = path.read_text().splitlines()[0].split(",")
+    assert header[:3] == ["time", "Li.p", "Cc.q"] and "i" in header and "U" in header
+    data = np.loadtxt(path, delimiter=",", skiprows=1)
+    assert np.allclose(data[:, header.index("i")], res["i"], rtol=1e-10, atol=1e-12)
+
+
+def test_jacobian_sparsity_covers_the_numeric_jacobian():
+    import sys
+
+    sys.path.insert(0, str(ROOT / "tests" / "benchmarks"))
+    from bench_engine import ladder
+
+    system = compile_model(ladder(6))
+    A, *_ = system.linearize(backend="numpy")
+    S = system.jacobian_sparsity()
+    assert np.all(S[np.abs(A) > 1e-9])          # every nonzero is predicted
+    assert S.sum() < S.size                      # and the pattern is really sparse
