@@ -420,6 +420,13 @@ def _output_path(path: str, model_file: str, option: str, suffixes: Sequence[str
 
 
 # ----------------------------------------------------------------- commands
+def _short(names: Sequence[str], limit: int = 12) -> str:
+    if not names:
+        return "none"
+    more = f" ... (+{len(names) - limit} more)" if len(names) > limit else ""
+    return ", ".join(names[:limit]) + more
+
+
 def cmd_check(args, progress: Progress) -> int:
     from .report import summary
 
@@ -429,15 +436,14 @@ def cmd_check(args, progress: Progress) -> int:
     out = sys.stdout
     print(f"{args.file}: ok: model '{s['name']}': {s['elements']} elements, {s['bonds']} bonds", file=out)
     states = system.state_names
-    shown = ", ".join(states[:12]) + (" ..." if len(states) > 12 else "")
-    print(f"  states ({len(states)}): {shown or 'none'}", file=out)
-    print(f"  inputs ({s['inputs']}): {', '.join(system.input_names) or 'none'}", file=out)
+    print(f"  states ({len(states)}): {_short(states)}", file=out)
+    print(f"  inputs ({s['inputs']}): {_short(system.input_names)}", file=out)
     print(f"  parameters: {s['parameters']}", file=out)
-    print(f"  outputs ({s['outputs']}): {', '.join(system.output_names) or 'none'}", file=out)
+    print(f"  outputs ({s['outputs']}): {_short(system.output_names)}", file=out)
     dc = s["derivative_causality"]
-    print(f"  derivative causality: {', '.join(dc) if dc else 'none'}", file=out)
+    print(f"  derivative causality: {_short(dc)}", file=out)
     if s["virtual"]:
-        print(f"  generalised velocities/efforts: {', '.join(s['virtual'])}", file=out)
+        print(f"  generalised velocities/efforts: {_short(s['virtual'])}", file=out)
     loops = s["algebraic_loops"]
     if loops:
         print(f"  algebraic loops ({len(loops)}):", file=out)

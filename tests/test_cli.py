@@ -322,6 +322,41 @@ def test_check_bundled_examples(path):
         assert "ok" in p.stdout
 
 
+def _robots():
+    return sorted(ROBOTS.glob("*.bg"))
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("path", _robots(), ids=lambda p: p.name)
+def test_simulate_and_draw_robots(path, tmp_path):
+    out = tmp_path / "r.csv"
+    p = run("-q", "simulate", path, "--stop", 0.05, "-o", out, timeout=600)
+    no_traceback(p)
+    assert p.returncode == 0, p.stderr
+    header, cols = read_csv(out)
+    js = json.loads(run("equations", path, "-f", "json").stdout)
+    # time, then every state by instance path, then every declared output by its name
+    assert header == ["time"] + [s["name"] for s in js["states"]] + \
+        [o["name"] for o in js["outputs"] if o["name"] not in {s["name"] for s in js["states"]}]
+    assert all(np.all(np.isfinite(v)) for v in cols.values())
+    svg = tmp_path / "r.svg"
+    p = run("draw", path, "-o", svg, timeout=600)
+    assert p.returncode == 0, p.stderr
+    assert ET.parse(svg).getroot().tag.endswith("svg")
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(not (ROBOTS / "finger.bg").exists(), reason="robots/finger.bg not bundled")
+def test_crosscheck_finger():
+    p = run("crosscheck", "--points", 20, "--no-closed-loop", timeout=900)
+    no_traceback(p)
+    assert p.returncode == 0, p.stderr
+    figures = dict(line.strip().rsplit(": ", 1) for line in p.stdout.splitlines()[1:])
+    assert float(figures["pointwise qdd_rel"]) < 1e-8
+    assert float(figures["pointwise mass_matrix_rel"]) < 1e-8
+    assert float(figures["open-loop max |q - q_d| [rad]"]) < 1e-3
+
+
 # ------------------------------------------------------------- export-fmu
 def test_export_fmu_refuses_wrong_suffix(tmp_path):
     p = run("export-fmu", RC, "-o", tmp_path / "x.zip")
