@@ -277,3 +277,133 @@ def test_dc_motor_simulates():
     res = simulate(derive_equations(assign_causality(m)), 0.5)
     w = np.asarray(res["omega_load"]).ravel()
     assert np.all(np.isfinite(w)) and w[-1] > 0
+
+
+# ------------------------------------------------- signal statement, options, data overrides
+SIGNAL_MODEL = """
+model Sig {
+    1 j
+    Se src = 1
+    I m = 2
+    src -> j
+    j -> m
+    integrate theta = flow(j)
+    signal R = rotz(theta) "a rotation computed once"
+    signal R2 = R * R
+    for i in 1..3 {
+        signal a[i] = i * theta
+    }
+    signal total = a[1] + a[2] + a[3]
+    output c = R2[1, 1]
+    output s = total
+}
+"""
+
+
+def test_signal_statement_maps_to_model_define():
+    m = load_model_text(SIGNAL_MODEL)
+    assert list(m.definitions) == ["R", "R2", "a[1]", "a[2]", "a[3]", "total"]
+    syms, exprs, span = m.definitions["R"]
+    assert syms.shape == (3, 3) and syms[0, 0].name == "R[0,0]"
+    theta = m.integrators["theta"].symbol
+    assert sp.simplify(exprs[0, 0] - sp.cos(theta)) == 0
+    assert span.line == 9
+    # R2 is written with the symbols of R, not with R's expanded expression
+    assert exprs_free(m.definitions["R2"][1]) <= {s for s in m.definitions["R"][0]}
+    assert m.definitions["total"][1][0, 0] == sum(m.definitions[f"a[{i}]"][0][0, 0] for i in (1, 2, 3))
+    assert m.outputs["c"].expr[0, 0] == m.definitions["R2"][0][0, 0]
+
+
+def exprs_free(mat):
+    return set().union(*(e.free_symbols for e in mat))
+
+
+def test_signal_values_simulate():
+    from bondgraph import compile_model, simulate
+
+    res = simulate(compile_model(load_model_text(SIGNAL_MODEL)), 1.0, step=0.25, backend="numpy")
+    theta = res.time ** 2 / 4  # d2theta/dt2 = 1/2
+    assert np.allclose(res["c"], np.cos(2 * theta), atol=1e-6)
+    assert np.allclose(res["s"], 6 * theta, atol=1e-6)
+
+
+def test_signal_in_instances_and_errors():
+    text = """
+    component Rot { integrate q = 1
+                    signal R = rotx(q) }
+    model M { Rot r
+              signal R0 = r.R * r.R
+              output x = R0[2, 2] }
+    """
+    m = load_model_text(text)
+    assert "r.R" in m.definitions and "R0" in m.definitions
+    with pytest.raises(ElaborationError, match="duplicate name 'x'"):
+        load_model_text("model M { let x = 1\n signal x = 2\n Se s = x; 1 j; s -> j }")
+    with pytest.raises(ElaborationError, match="undefined name 'y'"):
+        load_model_text("model M { signal x = y\n Se s = x; 1 j; s -> j }")
+    with pytest.raises(Exception, match="reserved word"):
+        load_model_text("model M { let signal = 1 }")
+
+
+def test_element_options_reach_the_model():
+    m = load_model_text("""
+    model M {
+        integrate q = 1
+        1 a : rot3
+        0 b : rot3
+        MTF r(orthogonal = 1) = rotz(q)
+        R e(causality = resistance) = skew([1, 2, 3])
+        Sf s : rot3 = [0, 0, 1]
+        s -> a; a -> r -> b; b -> e
+    }""")
+    assert m.elements["r"].options["orthogonal"] is True
+    assert m.elements["e"].options["causality"] == "resistance"
+    with pytest.raises(ElaborationError, match="unknown option 'orthogonl'.*did you mean 'orthogonal'"):
+        load_model_text("model M { Se s = 1; 1 j; TF t(orthogonl = 1) = 2; 1 k; R r = 1\n s -> j -> t -> k -> r }")
+    with pytest.raises(ElaborationError, match="option 'causality' is one of resistance, conductance"):
+        load_model_text("model M { Se s = 1; 1 j; R r(causality = fast) = 1\n s -> j -> r }")
+    with pytest.raises(ElaborationError, match="Se takes no options"):
+        load_model_text("model M { Se s(x = 1) = 1; 1 j; R r = 1\n s -> j -> r }")
+
+
+def test_data_override_at_load_time_and_per_instance(tmp_path):
+    (tmp_path / "t.json").write_text('{"k": [1, 2, 3]}')
+    (tmp_path / "u.json").write_text('{"k": [7, 8]}')
+    text = """
+    component Cell { data D = "t.json"
+                  param n = len(D.k)
+                  Se s = D.k[n]; 1 j; R r = 1; s -> j -> r }
+    model M { data D = "t.json"
+              data E = "u.json"
+              Cell c1
+              Cell c2(D = E)
+              output m1 = c1.n
+              output m2 = c2.n }
+    """
+    f = tmp_path / "m.bg"
+    f.write_text(text)
+    m = load_model(f)
+    assert m.parameters["c1.n"].value == 3 and m.parameters["c2.n"].value == 2
+    m = load_model(f, data={"D": {"k": [5]}})
+    assert m.parameters["c1.n"].value == 1 and m.elements["c1.s"].value[0, 0] == 5
+    m = load_model(f, data={"D": str(tmp_path / "u.json")})
+    assert m.parameters["c1.n"].value == 2
+    with pytest.raises(ElaborationError, match="unknown data table 'Z'"):
+        load_model(f, data={"Z": {}})
+    with pytest.raises(ElaborationError, match="must be a table"):
+        load_model(f, data={"D": 3})
+    with pytest.raises(ElaborationError, match="is a data table"):
+        load_model_text("component Cell { data D = \"x.json\" }\nmodel M { Cell c(D = 1) }")
+
+
+def test_bound_parameter_expressions_follow_the_parent():
+    m = load_model_text("""
+    component Inner { param k = 1
+                      Se s = k; 1 j; R r = 1; s -> j -> r }
+    model M { param a = 2
+              Inner x(k = 3 * a)
+              Inner y(k = 4) }
+    """)
+    assert "x.k" not in m.parameters and "y.k" in m.parameters
+    a = m.parameters["a"].symbol
+    assert m.elements["x.s"].value[0, 0] == 3 * a
