@@ -9,6 +9,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from ..resources import library_dir
+
 from .lagrange import LagrangeModel, LagrangeSimulation, RigidBody, load_model_dict, random_chain
 from .mdh import (
     Kinematics,
@@ -40,7 +42,7 @@ __all__ = [
 ]
 
 #: The single parameter source of the dexterous-hand finger (thesis Tables 2.7, 3.2, 3.3).
-FINGER_JSON = Path(__file__).resolve().parents[2] / "library" / "data" / "finger.json"
+FINGER_JSON = library_dir() / "data" / "finger.json"
 
 
 def finger_model(path: str | Path | None = None) -> LagrangeModel:
@@ -49,6 +51,6 @@ def finger_model(path: str | Path | None = None) -> LagrangeModel:
     Parameters
     ----------
     path : str or Path, optional
-        Defaults to :data:`FINGER_JSON` (``library/data/finger.json`` in the source tree).
+        Defaults to :data:`FINGER_JSON` (``library/data/finger.json``, bundled with the package).
     """
     return LagrangeModel.from_json(FINGER_JSON if path is None else path)
