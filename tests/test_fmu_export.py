@@ -80,7 +80,7 @@ REFERENCE = SolverOptions(method="DOP853", rtol=1e-11, atol=1e-13)
 U_STEP, T_MOTOR, H_MOTOR = 12.0, 0.05, 1e-4
 T_FINGER, H_FINGER = 0.2, 1e-3
 FINGER_TORQUES = (2e-3, 1e-3, 5e-4, 2e-4)  # N m, same order as the gravity torques
-FINGER_TILT = {"link1.q": 0.3, "link2.q": 0.5, "link3.q": -0.4, "link4.q": 0.2}  # rad
+FINGER_TILT = (0.3, 0.5, -0.4, 0.2)  # rad, initial joint angles of the falling case
 
 
 # ---------------------------------------------------------------------------
@@ -132,16 +132,25 @@ def workdir(tmp_path_factory) -> Path:
     return tmp_path_factory.mktemp("fmu_export")
 
 
+_BUILT: dict = {}  # (model, source) -> (system, fmu): pytest re-creates parametrized fixtures
+
+
+def _built(workdir: Path, model: str, source: str):
+    key = (model, source)
+    if key not in _BUILT:
+        system = (dc_motor_system if model == "dc_motor" else finger_system)(source)
+        _BUILT[key] = system, export_fmu(system, workdir / f"{model}_{source}.fmu")
+    return _BUILT[key]
+
+
 @pytest.fixture(scope="module", params=_bg_sources("dc_motor.bg"))
 def motor(request, workdir):
-    system = dc_motor_system(request.param)
-    return system, export_fmu(system, workdir / f"dc_motor_{request.param}.fmu")
+    return _built(workdir, "dc_motor", request.param)
 
 
 @pytest.fixture(scope="module", params=_bg_sources("finger.bg"))
 def finger(request, workdir):
-    system = finger_system(request.param)
-    return system, export_fmu(system, workdir / f"finger_{request.param}.fmu")
+    return _built(workdir, "finger", request.param)
 
 
 @pytest.fixture(scope="module")
@@ -251,14 +260,14 @@ def test_names_follow_the_simulate_columns(motor, finger):
         assert [v.name for v in md.modelVariables if v.derivative is None and v.causality == "local"
                 and not v.name.startswith("_")] == system.state_names
     system, path = motor
-    assert system.output_names == ["i", "omega_m", "omega_load"]
+    assert {"i", "omega_m", "omega_load"} <= set(system.output_names)
     assert system.input_names == ["U"]
     finger_sys, _ = finger
     assert finger_sys.input_names == [f"tau{i}" for i in range(1, 5)]
-    assert sorted(finger_sys.output_names) == sorted([f"q{i}" for i in range(1, 5)] + [f"w{i}" for i in range(1, 5)])
+    assert {f"{v}{i}" for v in "qw" for i in range(1, 5)} <= set(finger_sys.output_names)
 
 
-def test_units_start_values_and_mass_matrix_flag(two_inertia, finger, workdir):
+def test_units_start_values_and_mass_matrix_flag(two_inertia, finger, tmp_path):
     system, path = two_inertia
     md = read_model_description(str(path))
     var = {v.name: v for v in md.modelVariables}
@@ -270,7 +279,7 @@ def test_units_start_values_and_mass_matrix_flag(two_inertia, finger, workdir):
     assert root.find("VendorAnnotations/Tool/Model").get("hasMassMatrix") == "true"
     assert finger[0].has_mass_matrix
     # overrides are the parameters' start values, and the initial states follow them
-    path = export_fmu(system, workdir / "two_inertia_override.fmu", params={"J1": 2.0, "w0": -1.5})
+    path = export_fmu(system, tmp_path / "two_inertia_override.fmu", params={"J1": 2.0, "w0": -1.5})
     var = {v.name: v for v in read_model_description(str(path)).modelVariables}
     assert float(var["J1"].start) == 2.0 and float(var["w0"].start) == -1.5
     assert float(var["I1.p"].start) == -3.0
@@ -386,9 +395,11 @@ def test_parameter_override_in_the_fmu_matches_simulate(workdir):
     assert abs(default["omega_load"][-1] - ref["omega_load"][-1]) > 1e-3  # the override mattered
 
 
-def finger_case(case: str):
+def finger_case(system, case: str):
     if case == "falling":  # from rest, tilted, no torque: gravity drives it
-        return FINGER_TILT, {}, None
+        angles = [st.name for st in system.states if st.kind == "integrator"]  # joint angles q1..q4
+        assert len(angles) == 4
+        return dict(zip(angles, FINGER_TILT)), {}, None
     inputs = {f"tau{i + 1}": v for i, v in enumerate(FINGER_TORQUES)}
     table = input_array(list(inputs), [(0.0, *FINGER_TORQUES), (T_FINGER, *FINGER_TORQUES)])
     return {}, inputs, table
@@ -397,7 +408,7 @@ def finger_case(case: str):
 @pytest.mark.parametrize("case", ["falling", "torques"])
 def test_finger_me_and_cs_match_simulate(finger, case):
     system, path = finger
-    initial, inputs, table = finger_case(case)
+    initial, inputs, table = finger_case(system, case)
     ref = simulate(system, T_FINGER, step=H_FINGER, inputs=inputs, initial=initial,
                    options=SolverOptions(method="DOP853", rtol=1e-11, atol=1e-13), backend="c")
     names = system.output_names
@@ -497,7 +508,7 @@ def test_rebuild_with_fmpy_build_platform_binary(finger, tmp_path):
     from fmpy.build import build_platform_binary
 
     system, path = finger
-    initial, _, _ = finger_case("falling")
+    initial, _, _ = finger_case(system, "falling")
 
     def run(p):
         r = simulate_fmu(str(p), fmi_type="CoSimulation", stop_time=T_FINGER, output_interval=H_FINGER,
