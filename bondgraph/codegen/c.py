@@ -51,15 +51,19 @@ __all__ = ["CC", "CompilerUnavailable", "CModel", "generate_c", "compile_c_model
 
 #: The C compiler used when ``$BONDGRAPH_CC`` is not set.
 CC = "gcc"
-#: Programs with more assignments than this are compiled with ``-O1``
-#: (``-O2`` time grows faster than linearly on huge straight-line functions).
-BIG_PROGRAM = 20000
+#: Programs with more steps than this are compiled with ``-O1``: ``-O2`` time
+#: grows faster than linearly on huge straight-line functions (1000-section
+#: RC ladder, 9000 steps: about 4 s at -O1, 7 s at -O2; 3000 sections: 23 s
+#: against 41-58 s).
+BIG_PROGRAM = 5000
 #: Blocks up to this size keep their matrices on the stack; bigger ones use ``work``.
 STACK_BLOCK = 32
-#: Functions with more program steps than this are split into chunks of about
-#: CHUNK_LINES lines, with the program variables kept in ``work``: gcc's time
-#: grows faster than linearly with the size of one straight-line function.
-CHUNK_STEPS = 1500
+#: Functions with more program steps than this are split into chunk functions
+#: of about CHUNK_LINES lines that keep the program variables in ``work``.
+#: Off by default (None): measured on the RC ladder, the memory traffic makes
+#: gcc slower (dead-store and alias passes), not faster, than one function
+#: that stores each result as soon as it is known.
+CHUNK_STEPS: int | None = None
 CHUNK_LINES = 400
 
 # reason codes written to work[1]
@@ -353,7 +357,7 @@ def _doubles(vals) -> str:
 
 def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: int) -> tuple[str, int]:
     """One contract function (split into chunks for big programs); returns (C text, work needed)."""
-    chunked = len(steps) > CHUNK_STEPS
+    chunked = CHUNK_STEPS is not None and len(steps) > CHUNK_STEPS
     nm = _Namer(layout, chunked)
     em = _Emitter(system, nm, [])
     head, tail = setup(em)
