@@ -407,3 +407,24 @@ def test_bound_parameter_expressions_follow_the_parent():
     assert "x.k" not in m.parameters and "y.k" in m.parameters
     a = m.parameters["a"].symbol
     assert m.elements["x.s"].value[0, 0] == 3 * a
+
+
+def test_output_and_integrator_units_in_brackets():
+    from bondgraph.lang import load_model_text
+
+    text = """model M {
+    input U [V] = 1 V
+    Se s = U
+    1 j
+    R r = 2 Ohm
+    s -> j; j -> r
+    output i [A] = flow(r)
+    integrate energy [J] = effort(r) * flow(r)
+    for k in 1..2 {
+        output z[k] [A] = flow(r) * k
+    }
+}
+"""
+    m = load_model_text(text, "units.bg")
+    assert m.outputs["i"].unit == "A" and m.outputs["z[2]"].unit == "A"
+    assert m.integrators["energy"].unit == "J"

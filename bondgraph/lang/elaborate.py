@@ -1045,7 +1045,29 @@ class Elaborator:
             what = nxt if isinstance(nxt, str) else "[...]"
             self.fail(f"'{name}' has no member '{what}'", r.span)
 
+    def _unit_from_index(self, st, scope: Scope):
+        """``output w1 [V] = ...``: the grammar reads ``[V]`` as an index of the name.
+
+        When the last index is a bare name that is not defined here but is a
+        unit, it is the declared unit.  Returns (InstName, UnitDecl or None).
+        """
+        name, unit = st.name, st.unit
+        if unit is not None or not name.indices:
+            return name, unit
+        last = name.indices[-1]
+        if not isinstance(last, ast.Name) or last.name in scope.values or last.name in scope.members:
+            return name, unit
+        try:
+            u = parse_unit(last.name)
+        except UnitError:
+            return name, unit
+        decl = ast.UnitDecl(last.name, u.factor, u.dim.exps, span=last.span)
+        return ast.InstName(name.base, name.indices[:-1], span=name.span), decl
+
     def st_Integrate(self, st: ast.Integrate, scope: Scope, args) -> None:
+        nm_, unit_ = self._unit_from_index(st, scope)
+        if nm_ is not st.name:
+            st = ast.Integrate(nm_, unit_, st.expr, st.init, span=st.span)
         name = self.inst_name(st.name, scope)
         path = scope.prefix + name
         try:
@@ -1085,6 +1107,9 @@ class Elaborator:
             raise
 
     def st_Signal(self, st: ast.Signal, scope: Scope, args) -> None:
+        nm_, unit_ = self._unit_from_index(st, scope)
+        if nm_ is not st.name:
+            st = ast.Signal(nm_, unit_, st.expr, st.doc, span=st.span)
         name = self.inst_name(st.name, scope)
         path = scope.prefix + name
         # declared in the component's own layer, so it outlives the loop that made it
@@ -1114,6 +1139,9 @@ class Elaborator:
             raise
 
     def st_Output(self, st: ast.Output, scope: Scope, args) -> None:
+        nm_, unit_ = self._unit_from_index(st, scope)
+        if nm_ is not st.name:
+            st = ast.Output(nm_, unit_, st.expr, st.doc, span=st.span)
         name = self.inst_name(st.name, scope)
         path = scope.prefix + name
         v, d = self.eval(st.expr, scope)
