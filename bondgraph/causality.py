@@ -113,6 +113,12 @@ class _Assigner:
         self.virtual: list[VirtualSource] = []
         self.queue: list[Element] = []
         self.root: Element | None = None
+        # Completing a 1-junction whose last open bond would have to set its
+        # flow is a choice, not a consequence, once generalised velocities
+        # exist: it is deferred until the storage elements have had their say
+        # (otherwise a torque source could force a motor's shaft spring into
+        # derivative causality that a generalised velocity avoids).
+        self.complete = False
 
     # -- primitive
     def assign(self, bond: Bond, setter: Element) -> None:
@@ -185,7 +191,7 @@ class _Assigner:
         if len(imposed) == 1:
             for b in open_:
                 self.assign(b, el if strong_in else b.other(el))
-        elif len(open_) == 1:
+        elif len(open_) == 1 and (self.complete or strong_in):
             b = open_[0]
             self.assign(b, b.other(el) if strong_in else el)
         elif not open_ and bonds:
@@ -323,7 +329,10 @@ class _Assigner:
                 b = el.bonds[0]
                 want = el if el.kind == "C" else b.other(el)
                 self.try_assign([(b, want)], el)
-        # 4. resistors
+        # 4. complete the junctions, then resistors
+        self.complete = True
+        self.queue.extend(el for el in els if el.is_junction)
+        self.force([], None)
         for el in els:
             if el.kind == "R" and el.bonds[0] not in self.setter:
                 b = el.bonds[0]
