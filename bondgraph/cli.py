@@ -624,96 +624,59 @@ def cmd_draw(args, progress: Progress) -> int:
     return EXIT_OK
 
 
-def _fmu_builder():
-    """``bondgraph.export.export_fmu`` (EquationSystem → .fmu), or None when it is missing."""
-    import importlib.util
-
-    try:
-        if importlib.util.find_spec("bondgraph.export") is None:
-            return None
-    except (ImportError, ValueError):
-        return None
-    from . import export
-
-    return getattr(export, "export_fmu", None)
-
-
 def cmd_export_fmu(args, progress: Progress) -> int:
     out = _output_path(args.output, args.file, "-o", (".fmu",))
     if out.exists() and not args.force:
         raise CliError(f"-o {args.output}: the file exists already (pass --force to replace it)")
-    exporter = _fmu_builder()
-    if exporter is None:
-        raise CliError("export-fmu is not available in this installation (no bondgraph.export)", EXIT_USAGE)
+    from .export import export_fmu
+
     params = _param_overrides(_assignments(args.param, "--param"))
     model = _load(args.file, progress, params=params, top=args.top)
     _check_param_units(model, params)
     system = _compile(model, progress)
-    fmi_types = {"me": ["ModelExchange"], "cs": ["CoSimulation"], "both": ["ModelExchange", "CoSimulation"]}
+    solver = {k: v for k, v in (("solver", args.cs_solver), ("rtol", args.rtol), ("atol", args.atol))
+              if v is not None}
     with progress.step("building the FMU"):
-        _call_exporter(exporter, system, out, fmi_types[args.fmi_type],
-                       None if progress.quiet else progress.note, overwrite=args.force,
-                       solver={"solver": args.cs_solver, "rtol": args.rtol, "atol": args.atol})
+        export_fmu(system, str(out), fmi_type=args.fmi_type, overwrite=args.force,
+                   progress=None if progress.quiet else progress.note, **solver)
     progress.note(f"wrote {out}")
     return EXIT_OK
 
 
-def _call_exporter(exporter, system, out, fmi_types, note, overwrite=False, solver=None):
-    """Call ``exporter(system, out, ...)`` with the keyword arguments it accepts."""
-    import inspect
-
-    names = inspect.signature(exporter).parameters
-    kw = {}
-    if "fmi_types" in names:
-        kw["fmi_types"] = fmi_types
-    elif "fmi_type" in names:
-        kw["fmi_type"] = "both" if len(fmi_types) == 2 else fmi_types[0]
-    if "overwrite" in names:
-        kw["overwrite"] = overwrite  # an existing FMU is replaced only with --force
-    if "progress" in names and note is not None:
-        kw["progress"] = note
-    for key, value in (solver or {}).items():
-        if value is not None and key in names:
-            kw[key] = value
-    return exporter(system, str(out), **kw)
-
-
-def _bundled_robot(name: str) -> Path:
-    """A model shipped in ``bondgraph.robots`` (installed) or ``robots/`` (source tree)."""
-    try:
-        from importlib.resources import files
-
-        cand = Path(str(files("bondgraph.robots") / name))
-        if cand.is_file():
-            return cand
-    except (ImportError, ModuleNotFoundError, TypeError):
-        pass
-    return Path(__file__).resolve().parent.parent / "robots" / name
-
-
 def cmd_crosscheck(args, progress: Progress) -> int:
-    path = args.file or str(_bundled_robot("finger.bg"))
+    from .resources import robots_dir
+
+    path = args.file or str(robots_dir() / "finger.bg")
     if not Path(path).exists():
         raise CliError(f"{path}: no such file (give the chain model as FILE)")
     model = _load(path, progress, top=args.top)
     system = _compile(model, progress)
-    flow_system = None
-    if args.flow:
-        flow_system = _compile(_load(args.flow, progress), progress)
     from .crosscheck import crosscheck_chain
     from .reference import finger_model
 
     with progress.step("loading the Lagrange reference"):
         ref = finger_model(args.reference)
+    flow_system = None
     efforts = [e.strip() for e in (args.efforts or "").split(",") if e.strip()]
-    if flow_system is not None and not efforts:
-        raise CliError("--flow needs --efforts NAME,NAME,... (the joint effort signals to compare)", EXIT_USAGE)
+    if args.flow is not None:
+        flow_path = args.flow or str(robots_dir() / "finger_flow.bg")
+        flow_system = _compile(_load(flow_path, progress), progress)
+        efforts = efforts or [f"tau{i + 1}" for i in range(ref.n)]
     rep = crosscheck_chain(system, ref, system_flow=flow_system, effort_names=efforts, n_points=args.points,
                            backend=_backend_name(args.backend), closed=not args.no_closed_loop,
                            progress=None if progress.quiet else progress.note)
     print(f"crosscheck of '{system.name}' ({Path(path).name}) against the Lagrange reference:")
     for line in rep.lines():
         print(f"  {line}")
+    if args.plot:
+        out = _output_path(args.plot, path, "--plot", (".png", ".svg", ".pdf"))
+        from .plotting import plot_tracking
+
+        key = "closed_loop" if "closed_loop" in rep.results else "open_loop"
+        res, taus, torque_time = rep.results[key]
+        plot_tracking(res, taus, ref.n, path=out, torque_time=torque_time,
+                      title=f"{system.name}: {key.replace('_', ' ')} (cf. thesis Figs 3.25, 3.40)")
+        progress.note(f"wrote {out}")
     return EXIT_OK
 
 
@@ -836,8 +799,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("file", metavar="FILE", nargs="?", help="the chain model (default: the bundled finger.bg)")
     p.add_argument("--top", metavar="NAME", help="the model to use when FILE defines several")
     p.add_argument("--reference", metavar="JSON", help="parameter file of the reference (default: finger.json)")
-    p.add_argument("--flow", metavar="FILE", help="also check a flow-driven variant of the chain")
-    p.add_argument("--efforts", metavar="NAMES", help="comma-separated joint effort outputs of the --flow model")
+    p.add_argument("--flow", metavar="FILE", nargs="?", const="",
+                   help="also check a flow-driven variant of the chain (default: the bundled finger_flow.bg)")
+    p.add_argument("--efforts", metavar="NAMES",
+                   help="comma-separated joint effort signals of the --flow model (default: tau1..n)")
+    p.add_argument("--plot", metavar="OUT.png", help="plot joint trajectories and torques")
     p.add_argument("--points", type=int, default=1000, help="random states for the pointwise check (default 1000)")
     p.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop experiment")
     p.add_argument("--backend", choices=("auto", "numpy", "c"), default="auto", help="generated-code backend")

@@ -165,7 +165,8 @@ def flow_driven(system_flow: EquationSystem, ref, effort_names: Sequence[str], s
     """Joint efforts of the velocity-driven model vs the reference's inverse dynamics."""
     n = ref.n
     qf, qdf, qddf = desired_trajectory(n)
-    res = simulate(system_flow, stop, step=stop / 50, record=list(effort_names),
+    record = [n for n in effort_names if n not in system_flow.output_names]
+    res = simulate(system_flow, stop, step=stop / 50, record=record,
                    options=SolverOptions("DOP853", 1e-12, 1e-14), backend=backend)
     worst = 0.0
     for k, t in enumerate(res.time):
@@ -186,12 +187,12 @@ def crosscheck_chain(system: EquationSystem, ref, *, system_flow: EquationSystem
     say("open loop 0-0.2 s with a 0.1 ms torque table")
     err, res, taus = open_loop(system, ref, backend=backend)
     rep.figures["open-loop max |q - q_d| [rad]"] = err
-    rep.results["open_loop"] = (res, taus)
+    rep.results["open_loop"] = (res, taus, np.arange(len(taus)) * 1e-4)
     if closed:
         say("closed loop 0-2 s, computed torque kp=400 kv=40")
         err, res, taus = closed_loop(system, ref, backend=backend)
         rep.figures["closed-loop max |q - q_d| [rad]"] = err
-        rep.results["closed_loop"] = (res, taus)
+        rep.results["closed_loop"] = (res, taus, res.time)
     if system_flow is not None:
         say("flow-driven variant: joint efforts vs inverse dynamics")
         err, res = flow_driven(system_flow, ref, effort_names, backend=backend)

@@ -18,7 +18,7 @@ import sys
 from pathlib import Path
 from typing import Sequence
 
-__all__ = ["plot_result", "MAX_SUBPLOTS", "SAVE_FORMATS"]
+__all__ = ["plot_result", "plot_tracking", "MAX_SUBPLOTS", "SAVE_FORMATS"]
 
 #: more groups than this are drawn on a single shared axes
 MAX_SUBPLOTS = 6
@@ -125,6 +125,39 @@ def plot_result(result, names: Sequence[str] | None = None, path=None, title: st
     axes[-1].set_xlabel("time [s]")
     if len(t):
         axes[-1].set_xlim(t[0], t[-1])
+    if title:
+        fig.suptitle(title)
+    fig.tight_layout()
+    if path is not None:
+        fig.savefig(str(path))
+    return fig
+
+
+def plot_tracking(result, torques, n: int, path=None, title: str | None = None, torque_time=None):
+    """Joint trajectories and torques side by side (the layout of thesis Figs 3.25 and 3.40).
+
+    ``result`` holds outputs ``q1..qn``; ``torques`` is an (m, n) array sampled
+    at ``torque_time`` (default: the result's time points).
+    """
+    import numpy as np
+
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
+
+    fig = Figure(figsize=(11, 4))
+    FigureCanvasAgg(fig)
+    ax1, ax2 = fig.subplots(1, 2)
+    t = result.time
+    torques = np.asarray(torques)
+    tt = t if torque_time is None else np.asarray(torque_time)
+    for i in range(n):
+        ax1.plot(t, result[f"q{i + 1}"], label=f"q{i + 1}")
+        ax2.plot(tt, torques[:, i] * 1e3, label=f"tau{i + 1}")
+    ax1.set(xlabel="time [s]", ylabel="joint angle [rad]", title="joint trajectories")
+    ax2.set(xlabel="time [s]", ylabel="torque [mN·m]", title="joint torques")
+    for ax in (ax1, ax2):
+        ax.grid(True, alpha=0.3)
+        ax.legend(loc="best", fontsize="small", frameon=False)
     if title:
         fig.suptitle(title)
     fig.tight_layout()

@@ -347,14 +347,17 @@ def test_simulate_and_draw_robots(path, tmp_path):
 
 @pytest.mark.slow
 @pytest.mark.skipif(not (ROBOTS / "finger.bg").exists(), reason="robots/finger.bg not bundled")
-def test_crosscheck_finger():
-    p = run("crosscheck", "--points", 20, "--no-closed-loop", timeout=900)
+def test_crosscheck_finger(tmp_path):
+    png = tmp_path / "tracking.png"
+    p = run("crosscheck", "--points", 20, "--no-closed-loop", "--flow", "--plot", png, timeout=900)
     no_traceback(p)
     assert p.returncode == 0, p.stderr
     figures = dict(line.strip().rsplit(": ", 1) for line in p.stdout.splitlines()[1:])
     assert float(figures["pointwise qdd_rel"]) < 1e-8
     assert float(figures["pointwise mass_matrix_rel"]) < 1e-8
-    assert float(figures["open-loop max |q - q_d| [rad]"]) < 1e-3
+    assert float(figures["open-loop max |q - q_d| [rad]"]) < 1e-4
+    assert float(figures["flow-driven max rel |tau - tau_ref|"]) < 1e-9
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 # ------------------------------------------------------------- export-fmu

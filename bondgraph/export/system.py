@@ -99,61 +99,24 @@ def _bits(mask: int):
 def structural_dependencies(system: EquationSystem) -> tuple[list[FmuDependency], list[FmuDependency]]:
     """The states and inputs each ``der(x)`` and each output depends on.
 
-    Walks ``system.program`` once, keeping for every variable a Python int
-    bitset (bit ``k`` = state ``k``, bit ``nx + j`` = input ``j``) of the
-    states and inputs it depends on transitively.  Every variable of a
-    :class:`~bondgraph.equations.Block` (an algebraic loop or a mass-matrix
-    system) depends on the union of the block's inputs.  Time and
-    parameters carry no bits.
+    The bitsets of :meth:`EquationSystem.dependencies` (one walk over the
+    program; every variable of an algebraic loop or mass-matrix block depends
+    on the union of the block's inputs), as :class:`FmuDependency` lists.
 
     Returns
     -------
     (derivative_dependencies, output_dependencies)
         One :class:`FmuDependency` per state and per output, in system order.
     """
-    import sympy as sp
-
-    from ..equations import Assign, Block
-
     nx = len(system.states)
-    mask: dict = {}
-    for k, st in enumerate(system.states):
-        mask[st.symbol] = 1 << k
-    for j, item in enumerate(system.inputs):
-        mask[item[1]] = 1 << (nx + j)
-    get = mask.get
-
-    def of(expr) -> int:
-        m = 0
-        for a in expr.free_symbols:
-            m |= get(a, 0)
-        return m
-
-    for st in system.program:
-        if isinstance(st, Assign):
-            mask[st.symbol] = of(st.expr)
-        elif isinstance(st, Block):
-            m = 0
-            for a in st.inner:
-                m |= of(a.expr)
-            for r in st.residuals:
-                m |= of(r)
-            for v in st.tears:
-                mask[v] = m
-            for a in st.inner:
-                mask[a.symbol] = m
-        else:
-            raise ExportError(f"internal error: unknown program step {st!r}")
-
+    per_state, per_output = system.dependencies()
     state_mask = (1 << nx) - 1
 
     def dep(m: int) -> FmuDependency:
         return FmuDependency(states=list(_bits(m & state_mask)),
                              inputs=[b - nx for b in _bits(m >> nx << nx)])
 
-    ders = [dep(mask.get(st.derivative, 0)) for st in system.states]
-    outs = [dep(mask.get(sp.Symbol(f"out:{name}", real=True), 0)) for name in system.output_names]
-    return ders, outs
+    return [dep(m) for m in per_state], [dep(m) for m in per_output]
 
 
 # ---------------------------------------------------------------------------
