@@ -361,3 +361,26 @@ def test_chunked_functions_give_the_same_numbers(monkeypatch, tmp_path):
         two = two_inertias(J1=-4.0, J2=1.0, n=2.0)
         u, p = defaults(two)
         compile_c_model(two).derivatives(0.0, two.initial_state(), u, p)
+
+
+def test_finite_difference_jacobian_of_big_models_matches_symbolic():
+    """Models above the symbolic-Jacobian size get central differences in C; both agree."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent / "benchmarks"))
+    from bench_engine import ladder
+
+    from bondgraph.codegen.c import compile_c_model
+    from bondgraph.equations import compile_model
+
+    system = compile_model(ladder(5))
+    exact = compile_c_model(system, jacobian=True)
+    approx = compile_c_model(system, jacobian=False)
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=len(system.states))
+    u = np.zeros(len(system.inputs))
+    p = np.array([v for _, _, v, _ in system.parameters], dtype=float)
+    A1, B1, C1, D1 = exact.jacobian(0.0, x, u, p)
+    A2, B2, C2, D2 = approx.jacobian(0.0, x, u, p)
+    assert np.allclose(A1, A2, rtol=1e-7, atol=1e-8) and np.allclose(C1, C2, rtol=1e-7, atol=1e-8)

@@ -415,10 +415,12 @@ _FD_JACOBIAN = """int bg_jacobian(double t, const double *x, const double *u, co
         *z = z0;
         for (int i = 0; i < nx; ++i) {{
             double d = (f1[i] - f2[i]) / (2.0 * h);
+            if (!isfinite(d)) return BG_ERR_NAN;
             if (j < nx) {{ if (dfdx) dfdx[i * nx + j] = d; }} else if (dfdu) dfdu[i * nu + j - nx] = d;
         }}
         for (int i = 0; i < ny; ++i) {{
             double d = (y1[i] - y2[i]) / (2.0 * h);
+            if (!isfinite(d)) return BG_ERR_NAN;
             if (j < nx) {{ if (dydx) dydx[i * nx + j] = d; }} else if (dydu) dydu[i * nu + j - nx] = d;
         }}
     }}
