@@ -12,7 +12,10 @@ offending line and tries again, so one run reports several errors.
 """
 from __future__ import annotations
 
+import os
 import re
+import sys
+import threading
 from dataclasses import dataclass
 from functools import lru_cache
 from pathlib import Path
@@ -64,10 +67,83 @@ class _Postlex:
             yield tok
 
 
+_LARK_OPTIONS = dict(parser="lalr", lexer="contextual", propagate_positions=True,
+                     maybe_placeholders=False, start="start")
+
+
+def parser_cache_dir() -> Path | None:
+    """The folder of the cached LALR tables, or None when caching is off.
+
+    ``BONDGRAPH_CACHE_DIR`` names it (an empty value turns the cache off);
+    otherwise ``$XDG_CACHE_HOME/bondgraph`` or ``~/.cache/bondgraph``.  A
+    per-user folder, not the package folder, so it works after a read-only
+    install, and not the shared temporary folder, whose files other users
+    could plant (lark's cache is a pickle).
+    """
+    env = os.environ.get("BONDGRAPH_CACHE_DIR")
+    if env is not None:
+        return Path(env) if env.strip() else None
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    if base.startswith("~"):  # no home folder to expand
+        return None
+    return Path(base) / "bondgraph"
+
+
+def _cache_file(grammar: str) -> Path | None:
+    """Where the tables of this grammar, lark and Python version are cached (None: no cache)."""
+    import hashlib
+
+    import lark
+
+    folder = parser_cache_dir()
+    if folder is None:
+        return None
+    key = "\n".join([grammar, repr(sorted(_LARK_OPTIONS.items())), lark.__version__,
+                     "%d.%d" % sys.version_info[:2]])
+    return folder / f"bg-lark-{hashlib.sha256(key.encode('utf-8')).hexdigest()[:24]}.cache"
+
+
 @lru_cache(maxsize=1)
 def _parser() -> Lark:
-    return Lark(grammar_text(), parser="lalr", lexer="contextual", postlex=_Postlex(),
-                propagate_positions=True, maybe_placeholders=False, start="start")
+    """The LALR parser of ``bg.lark``.
+
+    Building the tables takes about 0.2 s, a large part of a CLI call, so they
+    are cached in :func:`parser_cache_dir` (lark's ``cache=``; lark also checks
+    the grammar's hash in the file).  A new cache file is written under a
+    unique name and renamed into place, so concurrent processes never read a
+    partial file.  Any failure to read or write the cache (read-only or missing
+    home folder, a corrupt file) falls back to building the tables in memory.
+    """
+    grammar = grammar_text()
+    try:
+        path = _cache_file(grammar)
+    except (OSError, ValueError, RuntimeError):  # pragma: no cover - odd environments
+        path = None
+    if path is not None:
+        if path.is_file():
+            try:
+                return Lark(grammar, postlex=_Postlex(), cache=str(path), **_LARK_OPTIONS)
+            except Exception:  # noqa: BLE001 - a bad cache must never break parsing
+                pass
+        else:
+            tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+            try:
+                path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+                parser = Lark(grammar, postlex=_Postlex(), cache=str(tmp), **_LARK_OPTIONS)
+            except OSError:
+                parser = None
+            else:
+                try:
+                    os.replace(tmp, path)  # atomic; lark only logs a failed write
+                except OSError:
+                    pass
+                return parser
+            finally:
+                try:
+                    tmp.unlink()
+                except OSError:
+                    pass
+    return Lark(grammar, postlex=_Postlex(), **_LARK_OPTIONS)
 
 
 # ------------------------------------------------------------------ the table
