@@ -50,6 +50,41 @@ __all__ = [
 ]
 
 
+def _partial(expr: sp.Expr, a: sp.Symbol) -> sp.Expr:
+    """``sp.diff(expr, a)`` for an ``expr`` that contains ``a``, without sympy's dispatch overhead.
+
+    Most equations are sums of products with ``a`` in one factor; for those
+    this builds exactly what sympy's ``Add``/``Mul`` derivative rules build
+    (``Add(*d terms)``, ``Mul(*other factors, d factor)``), so the result is
+    the same expression.  Anything else (powers, functions, several factors in
+    ``a``) goes to ``sp.diff``.
+    """
+    if expr == a:
+        return sp.S.One
+    if expr.is_Add:
+        return sp.Add(*[_partial(term, a) for term in expr.args if _contains(term, a)])
+    if expr.is_Mul:
+        args = expr.args
+        hit = -1
+        for i, f in enumerate(args):
+            if _contains(f, a):
+                if hit >= 0:
+                    return sp.diff(expr, a)
+                hit = i
+        if hit < 0:
+            return sp.S.Zero
+        return sp.Mul(*args[:hit], _partial(args[hit], a), *args[hit + 1:])
+    return sp.diff(expr, a)
+
+
+def _contains(expr: sp.Expr, a: sp.Symbol) -> bool:
+    if expr.is_Symbol:
+        return expr == a
+    if expr.is_Number:
+        return False
+    return a in expr.free_symbols
+
+
 def der(sym: sp.Symbol) -> sp.Symbol:
     """The symbol for the time derivative of the state ``sym``."""
     return sp.Symbol(f"der({sym.name})", real=True)
@@ -583,7 +618,7 @@ class _Builder:
             for a in expr.free_symbols:
                 if a is TIME or a in params:
                     continue
-                d = sp.diff(expr, a)
+                d = _partial(expr, a)
                 if d == 0:
                     continue
                 if a in state_der:
@@ -729,7 +764,7 @@ def make_block(sub: nx.DiGraph, eqs: list[Equation], owners: dict) -> Block:
         parts = []
         mask = 0
         for a in sorted(expr.free_symbols & in_block, key=lambda s: s.name):
-            d = sp.diff(expr, a)
+            d = _partial(expr, a)
             if d == 0:
                 continue
             if d.free_symbols & in_block:

@@ -41,9 +41,8 @@ ROOT = Path(__file__).resolve().parents[2]
 sys.path.insert(0, str(ROOT))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
+import bondgraph  # noqa: E402  (first: it sizes the sympy cache before sympy loads)
 from sympy.core.cache import clear_cache  # noqa: E402
-
-import bondgraph  # noqa: E402
 from bondgraph.causality import assign_causality  # noqa: E402
 from bondgraph.equations import derive_equations  # noqa: E402
 from bondgraph.lang.elaborate import elaborate  # noqa: E402
