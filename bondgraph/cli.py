@@ -13,6 +13,7 @@ Exit codes: see :data:`EXIT_CODES`.
 from __future__ import annotations
 
 import argparse
+import difflib
 import os
 import sys
 import threading
@@ -575,8 +576,15 @@ def cmd_simulate(args, progress: Progress) -> int:
             last[0] = now
             progress.transient(f"simulating t={t:.4g}/{args.stop:g} s")
 
+    record = list(args.record or [])
+    known = {str(v) for v in system.variables()}
+    for r in record:
+        if r not in known:
+            close = difflib.get_close_matches(r, sorted(known), n=3)
+            hint = f" (did you mean {', '.join(close)}?)" if close else " (`bondgraph equations` lists the names)"
+            raise CliError(f"--record {r}: no such variable{hint}", EXIT_USAGE)
     try:
-        result = simulate(system, args.stop, step=args.step, inputs=inputs, initial=initial,
+        result = simulate(system, args.stop, step=args.step, inputs=inputs, initial=initial, record=record,
                           options=opts, backend=backend, progress=None if progress.quiet else on_time)
     except (ValueError, TypeError) as e:
         from .errors import BondGraphError
@@ -589,6 +597,7 @@ def cmd_simulate(args, progress: Progress) -> int:
     result.info["units"] = {**{n: u for n, _e, u in system.outputs if u},
                             **{s.name: s.unit for s in system.states if s.unit}}
     columns = list(system.state_names) + [n for n in system.output_names if n not in system.state_names]
+    columns += [r for r in record if r not in columns]
     if out_csv is not None:
         result.to_csv(out_csv, columns=columns)
         progress.note(f"wrote {out_csv} ({len(result.time)} rows, {len(columns) + 1} columns)")
@@ -757,6 +766,9 @@ def build_parser() -> argparse.ArgumentParser:
                         "element (Cc=1e-6); repeatable")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write the results as CSV (overwritten)")
     p.add_argument("--plot", metavar="OUT.png", help="plot the outputs (or states) to a .png, .svg or .pdf file")
+    p.add_argument("--record", action="append", metavar="VAR",
+                   help="also record a bond effort or flow by name (e.g. motor.Lar.f, b12.e); repeatable; "
+                        "`bondgraph equations` lists the names")
     p.add_argument("--solver", metavar="NAME",
                    help="scipy solve_ivp method: LSODA (default), RK45, DOP853, Radau, BDF, RK23")
     p.add_argument("--rtol", type=float, metavar="R", help="relative tolerance (default 1e-6)")

@@ -397,3 +397,19 @@ def test_internal_errors_have_no_traceback(tmp_path):
     no_traceback(p)
     p = run("check", RC, env_extra={**env, "BONDGRAPH_DEBUG": "1"})
     assert p.returncode != 0 and "Traceback" in p.stderr
+
+
+def test_simulate_records_bond_variables(tmp_path):
+    out = tmp_path / "rc.csv"
+    p = run("simulate", RC, "--stop", "2", "--step", "0.5", "--input", "U=1", "--record", "Rr.e", "-o", out)
+    assert p.returncode == 0, p.stderr
+    rows = out.read_text().splitlines()
+    header = rows[0].split(",")
+    assert header[-1] == "Rr.e"
+    data = np.array([[float(v) for v in r.split(",")] for r in rows[1:]])
+    t = data[:, 0]
+    # RC = 1 s: the resistor voltage of the charging circuit is U exp(-t/RC)
+    assert np.allclose(data[:, -1], np.exp(-t), atol=1e-4)
+    bad = run("simulate", RC, "--stop", "1", "--record", "R.e")
+    assert bad.returncode == 2 and "did you mean Rr.e" in bad.stderr
+    no_traceback(bad)
