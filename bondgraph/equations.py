@@ -26,6 +26,7 @@ one expression, only small local derivatives are taken.
 """
 from __future__ import annotations
 
+import gc
 import math
 from dataclasses import dataclass, field
 from typing import Any, Iterable
@@ -804,7 +805,19 @@ def check_structure(sysm: EquationSystem) -> None:
 
 def derive_equations(cg: CausalGraph) -> EquationSystem:
     """Equations of a causal bond graph (see the module docstring)."""
-    return _Builder(cg).build()
+    # The derivation allocates hundreds of thousands of small, acyclic sympy
+    # objects that live until it returns; the cyclic garbage collector's
+    # repeated traversals of them cost ~25 % of the time on a 64-link chain
+    # (docs/benchmarks.md) and reclaim nothing.  Reference counting still frees
+    # everything; collection resumes (if it was on) when the derivation ends.
+    paused = gc.isenabled()
+    if paused:
+        gc.disable()
+    try:
+        return _Builder(cg).build()
+    finally:
+        if paused:
+            gc.enable()
 
 
 def compile_model(model: Model) -> EquationSystem:
