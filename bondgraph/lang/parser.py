@@ -78,7 +78,7 @@ def parser_cache_dir() -> Path | None:
     otherwise ``$XDG_CACHE_HOME/bondgraph`` or ``~/.cache/bondgraph``.  A
     per-user folder, not the package folder, so it works after a read-only
     install, and not the shared temporary folder, whose files other users
-    could plant (lark's cache is a pickle).
+    could plant (the cache is a pickle).
     """
     env = os.environ.get("BONDGRAPH_CACHE_DIR")
     if env is not None:
@@ -90,7 +90,7 @@ def parser_cache_dir() -> Path | None:
 
 
 def _cache_file(grammar: str) -> Path | None:
-    """Where the tables of this grammar, lark and Python version are cached (None: no cache)."""
+    """The cache file of this grammar, lark and Python version (None: no cache)."""
     import hashlib
 
     import lark
@@ -98,7 +98,7 @@ def _cache_file(grammar: str) -> Path | None:
     folder = parser_cache_dir()
     if folder is None:
         return None
-    key = "\n".join([grammar, repr(sorted(_LARK_OPTIONS.items())), lark.__version__,
+    key = "\n".join(["Lark.save", grammar, repr(sorted(_LARK_OPTIONS.items())), lark.__version__,
                      "%d.%d" % sys.version_info[:2]])
     return folder / f"bg-lark-{hashlib.sha256(key.encode('utf-8')).hexdigest()[:24]}.cache"
 
@@ -107,12 +107,13 @@ def _cache_file(grammar: str) -> Path | None:
 def _parser() -> Lark:
     """The LALR parser of ``bg.lark``.
 
-    Building the tables takes about 0.2 s, a large part of a CLI call, so they
-    are cached in :func:`parser_cache_dir` (lark's ``cache=``; lark also checks
-    the grammar's hash in the file).  A new cache file is written under a
-    unique name and renamed into place, so concurrent processes never read a
-    partial file.  Any failure to read or write the cache (read-only or missing
-    home folder, a corrupt file) falls back to building the tables in memory.
+    Building the tables takes 0.1-0.2 s, a large part of a CLI call, so the
+    built parser is cached (``Lark.save``/``Lark.load``) in a file of
+    :func:`parser_cache_dir` whose name holds the hash of the grammar, the
+    options, the lark version and the Python version.  A new file is written
+    under a unique name and renamed into place, so concurrent processes never
+    read a partial file.  Any failure to read or write it (read-only or missing
+    home folder, a corrupt file) falls back to building the tables.
     """
     grammar = grammar_text()
     try:
@@ -120,30 +121,31 @@ def _parser() -> Lark:
     except (OSError, ValueError, RuntimeError):  # pragma: no cover - odd environments
         path = None
     if path is not None:
-        if path.is_file():
-            try:
-                return Lark(grammar, postlex=_Postlex(), cache=str(path), **_LARK_OPTIONS)
-            except Exception:  # noqa: BLE001 - a bad cache must never break parsing
-                pass
-        else:
-            tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
-            try:
-                path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
-                parser = Lark(grammar, postlex=_Postlex(), cache=str(tmp), **_LARK_OPTIONS)
-            except OSError:
-                parser = None
-            else:
-                try:
-                    os.replace(tmp, path)  # atomic; lark only logs a failed write
-                except OSError:
-                    pass
+        try:
+            with open(path, "rb") as fh:
+                parser = Lark.load(fh)
+            if isinstance(parser.options.postlex, _Postlex) and parser.options.propagate_positions:
                 return parser
-            finally:
-                try:
-                    tmp.unlink()
-                except OSError:
-                    pass
-    return Lark(grammar, postlex=_Postlex(), **_LARK_OPTIONS)
+        except FileNotFoundError:
+            pass
+        except Exception:  # noqa: BLE001 - a bad cache file must never break parsing
+            pass
+    parser = Lark(grammar, postlex=_Postlex(), **_LARK_OPTIONS)
+    if path is not None:
+        tmp = path.with_name(f"{path.name}.{os.getpid()}.{threading.get_ident()}.tmp")
+        try:
+            path.parent.mkdir(mode=0o700, parents=True, exist_ok=True)
+            with open(tmp, "wb") as fh:
+                parser.save(fh)
+            os.replace(tmp, path)  # atomic
+        except Exception:  # noqa: BLE001 - not cached this time
+            pass
+        finally:
+            try:
+                tmp.unlink()
+            except OSError:
+                pass
+    return parser
 
 
 # ------------------------------------------------------------------ the table
