@@ -194,9 +194,10 @@ def section_rhs(repeat: int, quick: bool) -> None:
         label = f"bondgraph {name} backend `derivatives`" if name in ("numpy", "c") else name
         print(f"| {label} | {c * 1e6:.2f} | {c / hi:.1f}-{c / lo:.1f}x |")
     if "c" in costs:
-        ok = costs["c"] <= 2 * hi
-        print(f"C backend target (within 2x of pinocchio, <= {2 * hi * 1e6:.1f}-{2 * lo * 1e6:.1f} us): "
-              f"{'met' if ok else 'not met'} ({costs['c'] * 1e6:.2f} us)")
+        c = costs["c"]
+        verdict = ("met" if c <= 2 * lo else "met against 2 us, not against 1.6 us" if c <= 2 * hi else "not met")
+        print(f"C backend target (within 2x of pinocchio: <= {2 * lo * 1e6:.1f}-{2 * hi * 1e6:.1f} us): "
+              f"{verdict} ({c * 1e6:.2f} us)")
 
 
 def main() -> None:
