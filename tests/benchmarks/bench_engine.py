@@ -84,11 +84,13 @@ def timed(fn, *a, repeat: int = 1):
     return best, out
 
 
-def to_equations(model_fn, n):
-    m = model_fn(n)
+def to_equations(model_fn, n, with_build: bool = False):
     t0 = time.perf_counter()
+    m = model_fn(n)
+    t1 = time.perf_counter()
     system = derive_equations(assign_causality(m))
-    return time.perf_counter() - t0, system
+    t2 = time.perf_counter()
+    return (t2 - t0 if with_build else t2 - t1), system
 
 
 def slope(ns, ts):
@@ -130,10 +132,11 @@ def main() -> None:
 
     sizes = [1, 2, 4, 8, 16, 32, 64, 128, 256, 512, 1000] if not args.quick else [1, 4, 16, 32, 128]
     print("\n## RC ladder: time to equations and a 10 s simulation (BDF, numpy backend)")
-    print(f"{'n':>6} {'equations [s]':>14} {'sim 10 s [s]':>13} {'program steps':>14}")
+    print(f"{'n':>6} {'equations [s]':>14} {'build+eqs [s]':>14} {'sim 10 s [s]':>13} {'program steps':>14}")
     teq = []
     for n in sizes:
         t_eq, system = to_equations(ladder, n)
+        t_all = to_equations(ladder, n, with_build=True)[0]
         if n <= 256:
             t_eq = min(t_eq, to_equations(ladder, n)[0])
         teq.append(t_eq)
@@ -142,7 +145,7 @@ def main() -> None:
                                               options=SolverOptions("BDF", 1e-6, 1e-9)))
         else:
             t_sim = float("nan")
-        print(f"{n:>6} {t_eq:>14.4f} {t_sim:>13.3f} {len(system.program):>14}")
+        print(f"{n:>6} {t_eq:>14.4f} {t_all:>14.4f} {t_sim:>13.3f} {len(system.program):>14}")
     big = [i for i, n in enumerate(sizes) if n >= 32]
     print(f"growth exponent of time to equations (n >= 32): {slope([sizes[i] for i in big], [teq[i] for i in big]):.2f}")
 
