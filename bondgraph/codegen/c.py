@@ -650,18 +650,14 @@ class CModel:
         self._p[:] = p
 
     def derivatives(self, t, x, u, p) -> np.ndarray:
-        self._x[:] = x
-        self._u[:] = u
-        self._p[:] = p
+        self._load(x, u, p)
         rc = self._der_fn(t, self._xp, self._up, self._pp, self._dp, self._wp)
         if rc:
             self._raise(rc, t)
         return self._dx.copy()
 
     def outputs(self, t, x, u, p) -> np.ndarray:
-        self._x[:] = x
-        self._u[:] = u
-        self._p[:] = p
+        self._load(x, u, p)
         rc = self._out_fn(t, self._xp, self._up, self._pp, self._yp, self._wp)
         if rc:
             self._raise(rc, t)
