@@ -428,3 +428,13 @@ def test_output_and_integrator_units_in_brackets():
     m = load_model_text(text, "units.bg")
     assert m.outputs["i"].unit == "A" and m.outputs["z[2]"].unit == "A"
     assert m.integrators["energy"].unit == "J"
+    # compound units, even where an element has the name of a unit (s)
+    m = load_model_text("""model N {
+    Se s = 1 V
+    1 j
+    R r = 2 Ohm
+    s -> j; j -> r
+    output w [rad/s] = flow(r)
+    output a [m/s^2] = flow(r)
+}""", "units2.bg")
+    assert m.outputs["w"].unit == "rad/s" and m.outputs["a"].unit == "m/s^2"

@@ -1046,22 +1046,40 @@ class Elaborator:
             self.fail(f"'{name}' has no member '{what}'", r.span)
 
     def _unit_from_index(self, st, scope: Scope):
-        """``output w1 [V] = ...``: the grammar reads ``[V]`` as an index of the name.
+        """``output w1 [rad/s] = ...``: the grammar reads ``[rad/s]`` as an index of the name.
 
-        When the last index is a bare name that is not defined here but is a
+        When the last index is made only of names that are not defined here
+        (joined by ``*``, ``/`` and ``^`` with integer exponents) and reads as a
         unit, it is the declared unit.  Returns (InstName, UnitDecl or None).
         """
         name, unit = st.name, st.unit
         if unit is not None or not name.indices:
             return name, unit
         last = name.indices[-1]
-        if not isinstance(last, ast.Name) or last.name in scope.values or last.name in scope.members:
+
+        def text_of(e) -> str | None:
+            if isinstance(e, ast.Name):  # an element cannot be an index; a value can
+                return None if e.name in scope.values else e.name
+            if isinstance(e, ast.Number) and float(e.value).is_integer():
+                return e.text
+            if isinstance(e, ast.UnaryOp) and e.op == "-" and isinstance(e.operand, ast.Number):
+                inner = text_of(e.operand)
+                return None if inner is None else "-" + inner
+            if isinstance(e, ast.BinOp) and e.op in ("*", "/", "^"):
+                a, b = text_of(e.left), text_of(e.right)
+                if a is None or b is None or (e.op != "^" and not isinstance(e.right, (ast.Name, ast.BinOp))):
+                    return None
+                return f"{a}{e.op}{b}"
+            return None
+
+        text = text_of(last)
+        if text is None:
             return name, unit
         try:
-            u = parse_unit(last.name)
+            u = parse_unit(text)
         except UnitError:
             return name, unit
-        decl = ast.UnitDecl(last.name, u.factor, u.dim.exps, span=last.span)
+        decl = ast.UnitDecl(text, u.factor, u.dim.exps, span=last.span)
         return ast.InstName(name.base, name.indices[:-1], span=name.span), decl
 
     def st_Integrate(self, st: ast.Integrate, scope: Scope, args) -> None:
