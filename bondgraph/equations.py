@@ -396,6 +396,54 @@ class EquationSystem:
 
 
 # ====================================================================== build
+#: units of the states of storage elements and generalised velocities, by domain
+STATE_UNITS = {
+    # (kind, domain): C.q is flow integrated over time, I.p effort integrated over time
+    ("C", "electrical"): "C", ("I", "electrical"): "Wb",
+    ("C", "rotational"): "rad", ("I", "rotational"): "N*m*s",
+    ("C", "rot3"): "rad", ("I", "rot3"): "N*m*s",
+    ("C", "translational"): "m", ("I", "translational"): "N*s",
+    ("C", "trans3"): "m", ("I", "trans3"): "N*s",
+    ("C", "hydraulic"): "m^3", ("I", "hydraulic"): "Pa*s",
+    ("C", "magnetic"): "Wb", ("I", "magnetic"): "A*s",
+    # generalised velocities (flows) and efforts
+    ("velocity", "electrical"): "A", ("effort", "electrical"): "V",
+    ("velocity", "rotational"): "rad/s", ("effort", "rotational"): "N*m",
+    ("velocity", "rot3"): "rad/s", ("effort", "rot3"): "N*m",
+    ("velocity", "translational"): "m/s", ("effort", "translational"): "N",
+    ("velocity", "trans3"): "m/s", ("effort", "trans3"): "N",
+    ("velocity", "hydraulic"): "m^3/s", ("effort", "hydraulic"): "Pa",
+    ("velocity", "magnetic"): "V", ("effort", "magnetic"): "A",
+}
+
+
+def infer_domains(model: Model) -> dict:
+    """Domain of every element that has one, declared or spread along bonds.
+
+    A domain spreads across a bond between junctions and one-ports; it does
+    not cross a transformer or gyrator (whose ports may be in different
+    domains) unless a port of the two-port declares it.
+    """
+    dom: dict = {}
+    stack = []
+    for el in model.elements.values():
+        d = el.domain or next((p.domain for p in el.ports if p.domain), None)
+        if d is not None and el.kind not in ("TF", "GY"):
+            dom[el] = d
+            stack.append(el)
+    while stack:
+        el = stack.pop()
+        for b in el.bonds:
+            other = b.other(el)
+            if other in dom:
+                continue
+            if other.kind in ("TF", "GY"):
+                continue
+            dom[other] = dom[el]
+            stack.append(other)
+    return dom
+
+
 class _Builder:
     def __init__(self, cg: CausalGraph):
         self.cg = cg
@@ -404,6 +452,7 @@ class _Builder:
         self.states: list[State] = []
         self.owner: dict[sp.Symbol, Equation] = {}
         self.need_dot: list[tuple[sp.Symbol, str]] = []
+        self.domains = infer_domains(self.model)
 
     def add(self, owner: sp.Symbol, expr: Any, kind: str = "assign", origin: str = "") -> None:
         expr = sp.sympify(expr)
@@ -441,8 +490,13 @@ class _Builder:
         else:
             m = sp.Matrix(init) if isinstance(init, (list, tuple, sp.MatrixBase)) else sp.Matrix([init] * el.dim)
             inits = list(m)
+        domain = self.domains.get(el)
+        if domain is None and el.bonds:
+            domain = self.domains.get(el.bonds[0].other(el))
+        kind = ({"Sf": "velocity", "Se": "effort"}[el.kind] if el.options.get("virtual") else el.kind)
+        unit = STATE_UNITS.get((kind, domain))
         for s, n, i in zip(syms, names, inits):
-            self.states.append(State(n, s, der(s), i, f"{el.kind}.{var}", el.name))
+            self.states.append(State(n, s, der(s), i, f"{el.kind}.{var}", el.name, unit))
         return sp.Matrix(syms)
 
     def dots(self, v: sp.Matrix, origin: str) -> sp.Matrix:

@@ -399,3 +399,18 @@ def test_jacobian_sparsity_covers_the_numeric_jacobian():
     S = system.jacobian_sparsity()
     assert np.all(S[np.abs(A) > 1e-9])          # every nonzero is predicted
     assert S.sum() < S.size                      # and the pattern is really sparse
+
+
+def test_state_units_follow_the_domain_along_bonds():
+    m = Model("units")
+    j = m.junction1("j", domain="electrical")  # only the junction is tagged
+    m.bond(m.Se("src", 1.0), j)
+    m.bond(j, m.I("L", 0.5))
+    m.bond(j, m.C("Cap", 0.1))
+    gy = m.GY("k", 0.1)
+    m.bond(j, gy)
+    w = m.junction1("w", domain="rotational")
+    m.bond(gy, w)
+    m.bond(w, m.I("J", 0.01))
+    system = compile_model(m)
+    assert {s.name: s.unit for s in system.states} == {"L.p": "Wb", "Cap.q": "C", "J.p": "N*m*s"}

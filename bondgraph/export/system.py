@@ -50,39 +50,15 @@ __all__ = [
 #: Co-Simulation solver names accepted by :func:`export_fmu`.
 SOLVERS = {"dopri5": SOLVER_DORMAND_PRINCE, "rodas4": SOLVER_ROSENBROCK}
 
-# units of the energy variables of a storage element, by domain
-# (p of an I: effort integrated over time; q of a C: flow integrated over time)
-_MOMENTUM = {"electrical": "Wb", "rotational": "N.m.s", "rot3": "N.m.s",
-             "translational": "N.s", "trans3": "N.s", "hydraulic": "Pa.s",
-             "magnetic": "A.s"}
-_DISPLACEMENT = {"electrical": "C", "rotational": "rad", "rot3": "rad",
-                 "translational": "m", "trans3": "m", "hydraulic": "m3",
-                 "magnetic": "Wb"}
-_FLOW = {"electrical": "A", "rotational": "rad/s", "rot3": "rad/s",
-         "translational": "m/s", "trans3": "m/s", "hydraulic": "m3/s", "magnetic": "V"}
-_EFFORT = {"electrical": "V", "rotational": "N.m", "rot3": "N.m",
-           "translational": "N", "trans3": "N", "hydraulic": "Pa", "magnetic": "A"}
-
-
 def state_unit(system: EquationSystem, index: int) -> str:
-    """The unit of state ``index`` when it is known, else ``""``.
+    """The unit of state ``index`` in FMI's notation (``N.m.s``), or ``""`` when unknown.
 
-    An integrator state has its declared unit; a storage element's ``q`` or
-    ``p`` and a generalised velocity or effort get the unit of their domain
-    (``rotational`` I.p is ``N.m.s``, ``electrical`` C.q is ``C`` ...).
+    The engine gives integrators their declared unit and storage elements and
+    generalised velocities the unit of their domain
+    (:data:`bondgraph.equations.STATE_UNITS`).
     """
-    st = system.states[index]
-    if st.unit:
-        return str(st.unit)
-    model = getattr(system, "model", None)
-    elements = getattr(model, "elements", {}) or {}
-    el = elements.get(st.element)
-    domain = getattr(el, "domain", None)
-    if domain is None:
-        return ""
-    table = {"I.p": _MOMENTUM, "C.q": _DISPLACEMENT, "velocity": _FLOW,
-             "effort": _EFFORT}.get(st.kind)
-    return table.get(domain, "") if table else ""
+    unit = system.states[index].unit
+    return str(unit).replace("*", ".") if unit else ""
 
 
 # ---------------------------------------------------------------------------
