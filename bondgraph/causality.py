@@ -330,6 +330,19 @@ class _Assigner:
                 want = el if el.kind == "C" else b.other(el)
                 self.try_assign([(b, want)], el)
         # 4. complete the junctions, then resistors
+        if getattr(self, "prefer_generalised", False):
+            for el in els:
+                if el.kind != "1":
+                    continue
+                open_ = [b for b in el.bonds if b not in self.setter]
+                if (len(open_) == 1 and open_[0].other(el).kind == "R"
+                        and not any(self.setter.get(b) is el for b in el.bonds)):
+                    self.root = el
+                    try:
+                        self.add_virtual(el)
+                        self.propagate()
+                    except _Conflict as c:
+                        raise self.conflict_error(c, el) from None
         self.complete = True
         self.queue.extend(el for el in els if el.is_junction)
         self.force([], None)
@@ -371,12 +384,24 @@ class _Assigner:
         return CausalGraph(m, dict(self.setter), derivative, list(self.virtual))
 
 
-def assign_causality(model: Model) -> CausalGraph:
+def assign_causality(model: Model, *, prefer_generalised: bool = False) -> CausalGraph:
     """Run SCAP on ``model`` and return its :class:`CausalGraph`.
+
+    Parameters
+    ----------
+    prefer_generalised : bool
+        When a 1-junction's flow could only be set by a resistor (every other
+        bond imposes effort), give the junction a generalised velocity and the
+        resistor resistance causality, instead of putting the resistor in
+        conductance causality.  This is what a massless joint with viscous
+        friction between rigid bodies needs; :func:`bondgraph.equations.compile_model`
+        retries with it when the default choice leads to a higher-index model.
 
     Raises
     ------
     CausalityError
         On a causality conflict; the message names the elements involved.
     """
-    return _Assigner(model).run()
+    a = _Assigner(model)
+    a.prefer_generalised = prefer_generalised
+    return a.run()

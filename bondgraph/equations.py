@@ -35,7 +35,7 @@ import networkx as nx
 import sympy as sp
 
 from .causality import CausalGraph, assign_causality
-from .errors import EquationError
+from .errors import BondGraphError, EquationError
 from .model import Bond, Element, Model, t as TIME
 
 __all__ = [
@@ -664,10 +664,13 @@ class _Builder:
             eq = self.owner.get(v)
             if eq is None:
                 raise EquationError(f"internal error: no equation for '{v}'")
-            if v in ders or v.name.startswith(("der(", "dot(")):
-                raise EquationError(
+            if v in ders or v.name.startswith(("der(", "dot(")) or any(
+                    a.name.startswith(("der(", "dot(")) for a in eq.expr.free_symbols):
+                err = EquationError(
                     f"derivative causality at '{origin_of.get(v, eq.origin)}' needs a second derivative "
                     f"of a state (higher-index model); add compliance or damping to decouple it")
+                err.higher_index = True
+                raise err
             expr = eq.expr
             total = sp.diff(expr, TIME) if expr.has(TIME) else sp.Integer(0)
             for a in expr.free_symbols:
@@ -679,9 +682,11 @@ class _Builder:
                 if a in state_der:
                     da = state_der[a]
                 elif a in inputs:
-                    raise EquationError(
+                    err = EquationError(
                         f"derivative causality at '{origin_of.get(v, eq.origin)}' needs the time derivative "
                         f"of input '{inputs[a]}'; give that source as an expression of t instead")
+                    err.higher_index = True  # a generalised velocity may avoid it
+                    raise err
                 elif a in self.owner:
                     da = dot(a)
                     if a not in done:
@@ -875,5 +880,20 @@ def derive_equations(cg: CausalGraph) -> EquationSystem:
 
 
 def compile_model(model: Model) -> EquationSystem:
-    """Causality and equations in one call."""
-    return derive_equations(assign_causality(model))
+    """Causality and equations in one call.
+
+    If the default causality leads to a higher-index model (typically a
+    massless joint with a damper between rigid bodies, where SCAP puts the
+    damper in conductance causality), causality is assigned again preferring
+    a generalised velocity at such junctions, which gives an ordinary
+    ``M(x) der(x) = f`` system; the first error is raised if that fails too.
+    """
+    try:
+        return derive_equations(assign_causality(model))
+    except EquationError as first:
+        if not getattr(first, "higher_index", False):
+            raise
+        try:
+            return derive_equations(assign_causality(model, prefer_generalised=True))
+        except BondGraphError:
+            raise first from None

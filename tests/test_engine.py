@@ -346,12 +346,32 @@ def test_causality_can_be_inspected_and_preferred():
 
 
 def test_higher_index_model_is_refused_with_a_clear_error():
-    m = rlc_model()
-    b = [b for b in m.bonds if b.name == "Li"][0]
-    b.effort_from, b.fixed = m.element("Li"), True  # inductor forced into derivative causality
+    # a capacitor forced into derivative causality on a 0-junction with a current source and a
+    # resistor: its voltage would need its own second derivative
+    m = Model("bad_index")
+    node = m.junction0("node")
+    m.bond(m.Sf("src", sp.sin(m.t)), node)
+    m.bond(node, m.R("r", 2.0))
+    m.bond(node, m.C("cap", 0.1))
+    b = [b for b in m.bonds if b.name == "cap"][0]
+    b.effort_from, b.fixed = m.element("node"), True
     with pytest.raises(BondGraphError) as e:
         compile_model(m)
-    assert "derivative" in str(e.value)
+    assert "derivative" in str(e.value) and "cap" in str(e.value)
+
+
+def test_inductor_forced_into_derivative_causality_gets_a_generalised_velocity():
+    # the same series RLC with the inductor's stroke fixed the other way: the junction's
+    # current becomes a generalised velocity and the dynamics are unchanged
+    m = rlc_model(R=1.0, L=0.5, C=0.1, U=2.0)
+    b = [b for b in m.bonds if b.name == "Li"][0]
+    b.effort_from, b.fixed = m.element("Li"), True
+    system = compile_model(m)
+    assert [e.name for e in system.causal_graph.derivative] == ["Li"]
+    res = simulate(system, 5.0, step=0.01, options=TIGHT, backend="numpy")
+    a, wd = 1.0, np.sqrt(1 / (0.5 * 0.1) - 1.0)
+    i_exact = 2.0 / (0.5 * wd) * np.exp(-a * res.time) * np.sin(wd * res.time)
+    assert np.max(np.abs(res["i"] - i_exact)) < 1e-8
 
 
 # ------------------------------------------------- laws, inputs, results
@@ -414,3 +434,28 @@ def test_state_units_follow_the_domain_along_bonds():
     m.bond(w, m.I("J", 0.01))
     system = compile_model(m)
     assert {s.name: s.unit for s in system.states} == {"L.p": "Wb", "Cap.q": "C", "J.p": "N*m*s"}
+
+
+def test_damped_massless_joints_get_generalised_velocities():
+    """A damper on a massless joint between rigid links: the default SCAP choice (damper in
+    conductance) is higher-index; compile_model retries with a generalised velocity."""
+    from bondgraph.reference import LagrangeModel
+
+    links = [_link(np.pi / 2, 0.0, 1.0, 0.25, (0.01, 0.02, 0.03)),
+             _link(0.0, 0.5, 0.7, 0.2, (0.005, 0.01, 0.012))]
+    chain = _chain_dict(links)
+    b = (0.3, 0.1)
+    m = Model("damped")
+    add_serial_chain(m, chain)
+    for i in range(2):
+        m.bond(m.element(f"link{i + 1}.joint"), m.R(f"link{i + 1}.damper", b[i]))
+    system = compile_model(m)
+    assert system.has_mass_matrix
+    q0 = [0.7, -0.4]
+    res = simulate(system, 2.0, step=0.01, initial={"link1.q": q0[0], "link2.q": q0[1]},
+                   options=TIGHT, backend="numpy")
+    ref = LagrangeModel.from_dict(chain).simulate(
+        (0.0, 2.0), q0, [0.0, 0.0], tau_fn=lambda t, q, qd: -np.array(b) * qd, t_eval=res.time,
+        rtol=1e-12, atol=1e-13)
+    for i in range(2):
+        assert np.max(np.abs(res[f"q{i + 1}"] - ref.q[:, i])) < 1e-7
