@@ -17,6 +17,7 @@ Every problem found is collected; at the end one
 """
 from __future__ import annotations
 
+import dataclasses
 import difflib
 import json
 import math
@@ -1048,13 +1049,13 @@ class Elaborator:
     def _unit_from_index(self, st, scope: Scope):
         """``output w1 [rad/s] = ...``: the grammar reads ``[rad/s]`` as an index of the name.
 
-        When the last index is made only of names that are not defined here
+        When the last index is made only of names that are not values here
         (joined by ``*``, ``/`` and ``^`` with integer exponents) and reads as a
-        unit, it is the declared unit.  Returns (InstName, UnitDecl or None).
+        unit, it is the declared unit.  Returns the statement, rewritten if so.
         """
         name, unit = st.name, st.unit
         if unit is not None or not name.indices:
-            return name, unit
+            return st
         last = name.indices[-1]
 
         def text_of(e) -> str | None:
@@ -1074,18 +1075,16 @@ class Elaborator:
 
         text = text_of(last)
         if text is None:
-            return name, unit
+            return st
         try:
             u = parse_unit(text)
         except UnitError:
-            return name, unit
+            return st
         decl = ast.UnitDecl(text, u.factor, u.dim.exps, span=last.span)
-        return ast.InstName(name.base, name.indices[:-1], span=name.span), decl
+        return dataclasses.replace(st, name=ast.InstName(name.base, name.indices[:-1], span=name.span), unit=decl)
 
     def st_Integrate(self, st: ast.Integrate, scope: Scope, args) -> None:
-        nm_, unit_ = self._unit_from_index(st, scope)
-        if nm_ is not st.name:
-            st = ast.Integrate(nm_, unit_, st.expr, st.init, span=st.span)
+        st = self._unit_from_index(st, scope)
         name = self.inst_name(st.name, scope)
         path = scope.prefix + name
         try:
@@ -1125,9 +1124,7 @@ class Elaborator:
             raise
 
     def st_Signal(self, st: ast.Signal, scope: Scope, args) -> None:
-        nm_, unit_ = self._unit_from_index(st, scope)
-        if nm_ is not st.name:
-            st = ast.Signal(nm_, unit_, st.expr, st.doc, span=st.span)
+        st = self._unit_from_index(st, scope)
         name = self.inst_name(st.name, scope)
         path = scope.prefix + name
         # declared in the component's own layer, so it outlives the loop that made it
@@ -1157,9 +1154,7 @@ class Elaborator:
             raise
 
     def st_Output(self, st: ast.Output, scope: Scope, args) -> None:
-        nm_, unit_ = self._unit_from_index(st, scope)
-        if nm_ is not st.name:
-            st = ast.Output(nm_, unit_, st.expr, st.doc, span=st.span)
+        st = self._unit_from_index(st, scope)
         name = self.inst_name(st.name, scope)
         path = scope.prefix + name
         v, d = self.eval(st.expr, scope)
