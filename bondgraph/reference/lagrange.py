@@ -37,7 +37,7 @@ from scipy.integrate import solve_ivp
 
 from bondgraph.errors import Diagnostic, ElaborationError, SimulationError
 
-from .mdh import Kinematics, MDHJoint, forward_kinematics, validate_joints
+from .mdh import Kinematics, MDHJoint, forward_kinematics, mount_transform, validate_joints
 
 __all__ = [
     "RigidBody",
@@ -110,6 +110,7 @@ def load_model_dict(path: str | Path) -> dict[str, Any]:
 
 
 def _joint_from_dict(entry: Mapping[str, Any], index: int, default_parent: int) -> MDHJoint:
+    mount = entry.get("mount")
     return MDHJoint(
         alpha=float(entry.get("alpha", 0.0)),
         a=float(entry.get("a", 0.0)),
@@ -117,6 +118,7 @@ def _joint_from_dict(entry: Mapping[str, Any], index: int, default_parent: int) 
         theta_offset=float(entry.get("theta_offset", 0.0)),
         parent=int(entry.get("parent", default_parent)),
         name=str(entry.get("name", f"q{index + 1}")),
+        pre=None if mount is None else mount_transform(mount["R"], mount["p"]),
     )
 
 
@@ -196,7 +198,9 @@ class LagrangeModel:
 
         Missing ``parent`` means the previous joint (a serial chain); missing
         ``alpha``/``a``/``d``/``theta_offset``/``com`` mean zero; missing
-        ``gravity`` means ``[0, 0, -9.81]``.
+        ``gravity`` means ``[0, 0, -9.81]``.  An optional row field
+        ``mount: {R, p}`` is a constant transform applied before the row's MDH
+        transform (:attr:`MDHJoint.pre`).
         """
         try:
             entries = list(data["joints"])

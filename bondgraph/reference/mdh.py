@@ -20,6 +20,11 @@ Convention (thesis eq. (3.4), Craig's modified DH)::
 where ``p(i)`` is the parent of joint ``i`` (``i - 1`` in a serial chain).  The
 parameters ``alpha``, ``a`` of :class:`MDHJoint` ``i`` are the thesis'
 ``alpha_{i-1}``, ``a_{i-1}``, i.e. they are measured in the *parent* frame.
+
+A joint may carry a constant *mount* ``pre = [R p; 0 1]`` (:func:`mount_transform`),
+applied before its MDH transform: ``g_{p(i) i} = pre_i Rx Tx Rz Tz``.  This places
+a sub-tree (a hand on a wrist, a head on a torso, a finger on a palm) whose own
+frame 0 is not an MDH frame of the parent body.
 All functions accept complex joint angles so that callers can differentiate
 by the complex-step method (transposes are plain transposes, never conjugate).
 """
@@ -37,6 +42,7 @@ __all__ = [
     "MDHJoint",
     "Kinematics",
     "mdh_transform",
+    "mount_transform",
     "validate_joints",
     "support_matrix",
     "joint_frames",
@@ -64,6 +70,10 @@ class MDHJoint:
         come before their children.
     name : str
         Optional label, e.g. ``"q1"``.
+    pre : 4x4 array_like, optional
+        Constant transform applied before the MDH transform (a mount):
+        ``g_{p(i) i} = pre Rx(alpha) Tx(a) Rz(theta) Tz(d)``.  ``None`` is the
+        identity.  Stored as a tuple of tuples, so joints stay comparable.
     """
 
     alpha: float
@@ -72,6 +82,36 @@ class MDHJoint:
     theta_offset: float = 0.0
     parent: int = -1
     name: str = ""
+    pre: tuple[tuple[float, ...], ...] | None = None
+
+    def __post_init__(self) -> None:
+        if self.pre is not None:
+            try:
+                rows = np.asarray(self.pre, dtype=float)
+            except (TypeError, ValueError):
+                return  # validate_joints reports it
+            if rows.ndim == 2:
+                object.__setattr__(self, "pre", tuple(tuple(r) for r in rows.tolist()))
+
+    def pre_matrix(self) -> NDArray | None:
+        """The mount ``pre`` as a (4, 4) array, or ``None``."""
+        return None if self.pre is None else np.array(self.pre, dtype=float)
+
+
+def mount_transform(R: ArrayLike, p: ArrayLike) -> NDArray:
+    """The constant homogeneous transform ``[R p; 0 1]`` of a mount.
+
+    Parameters
+    ----------
+    R : array_like, shape (3, 3)
+        Child frame axes as the columns, in the parent body frame.
+    p : array_like, shape (3,)
+        Child frame origin in the parent body frame [m].
+    """
+    g = np.eye(4)
+    g[:3, :3] = np.asarray(R, dtype=float).reshape(3, 3)
+    g[:3, 3] = np.asarray(p, dtype=float).reshape(3)
+    return g
 
 
 def mdh_transform(alpha: complex | float, a: complex | float, theta: complex | float,
@@ -118,6 +158,20 @@ def validate_joints(joints: Sequence[MDHJoint]) -> None:
         for field in ("alpha", "a", "d", "theta_offset"):
             if not np.isfinite(getattr(j, field)):
                 diags.append(Diagnostic(f"{label}: {field} is not finite", path=label))
+        if j.pre is not None:
+            try:
+                g = np.asarray(j.pre, dtype=float)
+            except (TypeError, ValueError):
+                g = np.full((1, 1), np.nan)
+            if g.shape != (4, 4) or not np.all(np.isfinite(g)):
+                diags.append(Diagnostic(f"{label}: pre must be a finite 4x4 transform", path=label))
+            else:
+                r = g[:3, :3]
+                if (np.abs(r.T @ r - np.eye(3)).max() > 1e-9 or np.linalg.det(r) < 0
+                        or np.abs(g[3] - (0.0, 0.0, 0.0, 1.0)).max() > 0):
+                    diags.append(Diagnostic(
+                        f"{label}: pre is not a rigid transform [R p; 0 1] with R a proper rotation",
+                        path=label))
     if diags:
         raise ElaborationError(diagnostics=diags)
 
@@ -151,20 +205,24 @@ def joint_frames(joints: Sequence[MDHJoint], q: ArrayLike,
     q : array_like, shape (n,)
         Joint angles [rad]; may be complex.
     base_transform : array_like, shape (4, 4), optional
-        Pose of frame 0 in the world frame; identity when omitted.
+        Pose of frame 0 in the world frame; identity when omitted.  May be
+        complex (complex-step differentiation through a moving base).
 
     Returns
     -------
     numpy.ndarray, shape (n, 4, 4)
         ``frames[i]`` is the pose of frame ``i + 1`` (the frame of joint
-        ``i``, 0-based) in the world frame.
+        ``i``, 0-based) in the world frame; a joint's mount ``pre`` is applied
+        before its MDH transform.
     """
     q = np.asarray(q)
-    base = np.eye(4) if base_transform is None else np.asarray(base_transform, dtype=float)
-    dtype = np.result_type(q, float)
+    base = np.eye(4) if base_transform is None else np.asarray(base_transform)
+    dtype = np.result_type(q, base, float)
     frames = np.zeros((len(joints), 4, 4), dtype=dtype)
     for i, j in enumerate(joints):
         parent = base if j.parent < 0 else frames[j.parent]
+        if j.pre is not None:
+            parent = parent @ np.asarray(j.pre, dtype=float)
         frames[i] = parent @ mdh_transform(j.alpha, j.a, q[i] + j.theta_offset, j.d)
     return frames
 

@@ -30,35 +30,87 @@ reference does not reproduce it.
 """
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 
-__all__ = ["PlatformParams", "Platform"]
+from bondgraph.errors import ElaborationError
+
+from ..resources import library_dir
+
+__all__ = ["PlatformParams", "Platform", "ROBOT_JSON"]
 
 NQ = 5
+
+#: The robot's parameter table (library/data/robot.json), the single source of the platform numbers.
+ROBOT_JSON = library_dir() / "data" / "robot.json"
+
+
+def _robot_platform(path: str | Path | None = None) -> dict[str, Any]:
+    with open(ROBOT_JSON if path is None else path, encoding="utf-8") as fh:
+        return json.load(fh)["platform"]
+
+
+def _planar(table: dict[str, Any]) -> dict[str, float]:
+    """The planar parameters of a robot.json ``platform`` table."""
+    com = [float(c) for c in table.get("com", (0.0, 0.0, 0.0))]
+    if abs(com[1]) > 0.0:
+        raise ElaborationError(
+            f"platform com {com}: a lateral offset is not supported (only the forward offset d = com[0])")
+    inertia = np.asarray(table["I_c"], dtype=float)
+    return {"m_c": float(table["m_c"]),
+            "I_c": float(inertia[2, 2]) if inertia.ndim == 2 else float(inertia),
+            "m_w": float(table["m_w"]), "I_w": float(table["I_w"]),
+            "r_v": float(table["r_v"]), "b_v": float(table["b_v"]), "d": com[0]}
+
+
+_DEFAULT = _planar(_robot_platform())
+_SRC = "library/data/robot.json platform"
 
 
 @dataclass(frozen=True)
 class PlatformParams:
-    """Platform parameters in SI units, each with its source."""
+    """Platform parameters in SI units, each with its source.
 
-    m_c: float = 50.0
-    I_c: float = 28.3
-    m_w: float = 1.0
-    I_w: float = 0.005
-    r_v: float = 0.1
-    b_v: float = 0.5
-    d: float = 0.0
+    The defaults are read from ``library/data/robot.json`` (its ``platform``
+    table, the table the ``.bg`` platform reads); :meth:`from_robot` reads another
+    file.  Only ``I_c[2][2]`` (the yaw inertia) enters the planar motion.
+    """
+
+    m_c: float = _DEFAULT["m_c"]
+    I_c: float = _DEFAULT["I_c"]
+    m_w: float = _DEFAULT["m_w"]
+    I_w: float = _DEFAULT["I_w"]
+    r_v: float = _DEFAULT["r_v"]
+    b_v: float = _DEFAULT["b_v"]
+    d: float = _DEFAULT["d"]
     source: dict = field(default_factory=lambda: {
-        "m_c": "Table 2.6, 'Lower body' mass 50 kg (taken as the chassis without wheels)",
-        "I_c": "Table 2.6, 'Lower body' I_zz = 2.83e7 kg mm^2 = 28.3 kg m^2",
-        "m_w": "ASSUMED (not in the thesis): 1.0 kg per driving wheel",
-        "I_w": "ASSUMED (not in the thesis): 1/2 m_w r_v^2 = 0.005 kg m^2 (solid disc)",
-        "r_v": "ASSUMED (not in the thesis): wheel radius 0.1 m",
-        "b_v": "ASSUMED (not in the thesis): distance between driving wheels 0.5 m",
-        "d": "thesis: COM on the wheel axle ((3.1) constrains the COM), d = 0",
+        "m_c": f"{_SRC}.m_c: Table 2.6, 'Lower body' mass (taken as the chassis without wheels)",
+        "I_c": f"{_SRC}.I_c[2][2]: Table 2.6, 'Lower body' I_zz = 2.83e7 kg mm^2 = 28.3 kg m^2",
+        "m_w": f"{_SRC}.m_w: CHOSEN there (not in the thesis), per driving wheel",
+        "I_w": f"{_SRC}.I_w: CHOSEN there (not in the thesis), 1/2 m_w r_v^2 (solid disc)",
+        "r_v": f"{_SRC}.r_v: CHOSEN there (not in the thesis), wheel radius",
+        "b_v": f"{_SRC}.b_v: CHOSEN there (not in the thesis), distance between driving wheels",
+        "d": f"{_SRC}.com[0]: COM on the wheel axle ((3.1) constrains the COM), d = 0",
     })
+
+    @classmethod
+    def from_robot(cls, path: str | Path | None = None, **overrides: float) -> PlatformParams:
+        """The parameters of the ``platform`` table of a robot.json file (default: the bundled one).
+
+        ``overrides`` replace single fields, e.g. ``d=0.15``.
+
+        Raises
+        ------
+        bondgraph.errors.ElaborationError
+            If the chassis COM has a lateral offset (not representable by ``d``).
+        """
+        values = _planar(_robot_platform(path))
+        values.update(overrides)
+        return cls(**values)
 
     @property
     def m(self) -> float:
