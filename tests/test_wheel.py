@@ -17,6 +17,7 @@ References and tolerances (all analytic; nothing is taken from our own output):
 """
 from __future__ import annotations
 
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -32,8 +33,9 @@ ROOT = Path(__file__).resolve().parents[1]
 LIBRARY = ROOT / "library"
 TIGHT = SolverOptions("LSODA", 1e-11, 1e-13)
 
-# the Wheel defaults (library/wheel.bg; assumed values, see its header)
-R_V, M_W, I_W = 0.1, 2.0, 0.01
+# the Wheel defaults: the platform table library/data/robot.json (chosen values, see its notes)
+_PLATFORM = json.loads((LIBRARY / "data" / "robot.json").read_text())["platform"]
+R_V, M_W, I_W = (float(_PLATFORM[k]) for k in ("r_v", "m_w", "I_w"))
 # the DCMotor defaults (library/dc_motor.bg)
 RA, KM, BM, KR = 1.2, 0.05, 1e-6, 100.0
 
@@ -170,3 +172,17 @@ def test_fmu_of_the_torque_case_matches_simulate(tmp_path):
     for name in ("v", "omega"):
         got = np.interp(ref.time, res["time"], res[name])
         assert np.max(np.abs(got - ref[name])) <= 1e-6 * np.max(np.abs(ref[name]))
+
+
+def test_defaults_come_from_the_platform_table_and_stay_tunable(tmp_path):
+    # the wheel's parameters are read from robot.json (platform.*), and a parameter given per
+    # instance or at compile time still overrides them
+    sys_ = wheel_system(TORQUE, tmp_path, "Defaults")
+    values = {name: v for name, _, v, _ in sys_.parameters}
+    assert values["wheel.r_v"] == R_V and values["wheel.m_w"] == M_W and values["wheel.I_w"] == I_W
+    assert (R_V, M_W) == (0.1, 2.0) and abs(I_W - M_W * R_V ** 2 / 2) <= 1e-15   # the table's notes
+    body = TORQUE.replace("Wheel wheel", "Wheel wheel(r_v = 0.2, I_w = 0.04)")
+    sys2 = wheel_system(body, tmp_path, "Override")
+    res = simulate(sys2, 1.0, step=0.5, options=TIGHT, backend="numpy")
+    a = 2.0 * 0.2 / (0.04 + (M_W + 20.0) * 0.2 ** 2)
+    assert abs(res["v"][-1] - a) <= 1e-9 * a
