@@ -352,3 +352,81 @@ def test_upper_body_matches_the_lagrange_reference():
     assert worst_a < RTOL, worst_a
     assert worst_m < RTOL, worst_m
     assert worst_g < RTOL, worst_g
+
+
+# ---------------------------------------------------------------- 2. energy
+def _amplitude(name: str) -> float:
+    """Input amplitudes that keep the motion moderate over the short runs."""
+    if name.startswith("U_"):
+        return 6.0                       # V
+    if name.startswith("tau_wheel"):
+        return 5.0                       # N*m
+    if name.startswith(("tau_rh_", "tau_lh_", "tau_er", "tau_el")):
+        return 0.002                     # fingers and eyes: grams and millimetres
+    return 0.5
+
+
+def _random_inputs(energy: Energy, seed: int):
+    """Smooth random inputs: a sum of two sines per input (callables of t)."""
+    rng = np.random.default_rng(seed)
+    fun = {}
+    for name in energy.inputs:
+        amp = _amplitude(name)
+        a, w, ph = rng.uniform(-amp, amp, 2), rng.uniform(2, 15, 2), rng.uniform(0, 2 * np.pi, 2)
+        fun[name] = lambda t, a=a, w=w, ph=ph: float(a @ np.sin(w * t + ph))
+    return fun
+
+
+def energy_rate_figure(name: str, stop: float = 0.3, backend: str = "numpy", seed: int = 3):
+    """max |dE/dt - P| / max |P| along a random-input run (P: input power)."""
+    energy = Energy(SPECS[name], backend)
+    inputs = _random_inputs(energy, seed)
+    res = simulate(energy.out.system, stop, step=stop / 30, inputs=inputs, backend=backend)
+    worst, scale = 0.0, 0.0
+    for t, x in zip(res.time, res.states):
+        u = np.array([inputs[n](t) for n in energy.inputs])
+        p, mag = energy.power(x, u)
+        worst = max(worst, abs(energy.rate(x, u) - p))
+        scale = max(scale, mag)
+    return worst / scale, scale
+
+
+def moving_start(energy: Energy, seed: int = 4):
+    """initial= overrides: joint angles in [-0.5, 0.5] rad, rates in [-1, 1] rad/s,
+    wheel rates in [-2, 2] rad/s."""
+    rng = np.random.default_rng(seed)
+    names = energy.out.system.state_names
+    init = {}
+    for c in energy.spec.coords:
+        if "_lh_l" in c or "_rh_l" in c:     # the little finger follows the ring finger
+            continue
+        init[names[energy.out.state_index(c)]] = rng.uniform(-0.5, 0.5)
+        init[names[energy.out.state_index("w_" + c[2:])]] = rng.uniform(-1, 1)
+    if energy.spec.platform:
+        for w in ("omega_r", "omega_l"):
+            init[names[energy.out.state_index(w)]] = rng.uniform(-2, 2)
+    return init
+
+
+def energy_drift_figure(name: str, stop: float = 5.0, backend: str = "numpy", params=None):
+    """max |E(t) - E(0)| / max T over a run with zero inputs from a moving start."""
+    energy = Energy(SPECS[name], backend)
+    opts = SolverOptions("DOP853", rtol=1e-12, atol=1e-12)
+    res = simulate(energy.out.system, stop, step=stop / 50, initial=moving_start(energy),
+                   params=params, options=opts, backend=backend)
+    parts = np.array([energy.parts(x) for x in res.states])
+    E = parts.sum(axis=1)
+    return float(np.abs(E - E[0]).max() / parts[:, 0].max()), res
+
+
+def test_upper_body_energy_rate_is_the_input_power():
+    rel, scale = energy_rate_figure("upper_body")
+    print(f"upper_body: dE/dt vs input power {rel:.2e} (scale {scale:.3g} W)")
+    assert rel < RTOL
+
+
+def test_upper_body_energy_is_conserved_without_inputs():
+    rel, res = energy_drift_figure("upper_body", backend="c")
+    print(f"upper_body: energy drift over 5 s {rel:.2e}")
+    assert rel < RTOL
+    assert np.ptp(res["q_w2"]) > 0.1            # it really moved
