@@ -513,8 +513,9 @@ class MobileManipulator:
         rot = geometry[0]
         inertia = np.einsum("bnij,njk,bnlk->bnil", rot, self._inertia, rot)
         # einsum, not matmul: no multi-threaded BLAS for these small products
-        m = np.einsum("n,bnik,bnil->bkl", self._mass, jv, jv)
-        m += np.einsum("bnik,bnij,bnjl->bkl", jw, inertia, jw)
+        jm = jv * np.sqrt(self._mass)[None, :, None, None]
+        m = np.einsum("bnik,bnil->bkl", jm, jm)
+        m += np.einsum("bnik,bnil->bkl", jw, np.einsum("bnij,bnjl->bnil", inertia, jw))
         return m
 
     def _twists(self, qb: NDArray, z: NDArray, org: NDArray, qd: NDArray) -> tuple[NDArray, NDArray]:
