@@ -1,7 +1,9 @@
 """Independent reference models (numpy/scipy only, no bond-graph engine).
 
-Used to cross-check the bond-graph stages: MDH kinematics (:mod:`.mdh`) and
-Lagrange dynamics of chains and trees (:mod:`.lagrange`).  The finger
+Used to cross-check the bond-graph stages: MDH kinematics (:mod:`.mdh`),
+Lagrange dynamics of chains and trees (:mod:`.lagrange`), the differential-drive
+platform (:mod:`.platform`) and the whole nonholonomic mobile manipulator
+(:mod:`.mobile`).  The finger
 parameters live in ``library/data/finger.json``; see
 ``docs/reference_model.md`` for the schema.
 """
@@ -18,13 +20,19 @@ from .mdh import (
     forward_kinematics,
     joint_frames,
     mdh_transform,
+    mount_transform,
     point_jacobian,
     support_matrix,
     validate_joints,
 )
 
+from .mobile import MobileManipulator, MobileSimulation
+
 __all__ = [
     "FINGER_JSON",
+    "MobileManipulator",
+    "MobileSimulation",
+    "mount_transform",
     "Kinematics",
     "LagrangeModel",
     "LagrangeSimulation",

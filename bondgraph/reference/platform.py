@@ -23,6 +23,11 @@ S_v^T E_v with E_v from (3.27).
 
 Sign convention of (3.19): M q'' + C q' + A^T lambda = E tau.
 
+Parameters: ``PlatformParams()`` reads the ``platform`` table of
+``library/data/robot.json`` (the table the .bg platform reads);
+``PlatformParams.from_robot(path, **overrides)`` another file or single fields.
+The whole robot on this platform is :mod:`.mobile`.
+
 With d = 0, M is constant, C = 0 and S^T M S' = 0, so C_bar = 0.  The Cv
 listing printed in 3.1.3.1 has all four entries equal and non-zero; it is
 symmetric, so it would violate Property 3.2 (M_bar is constant); this
