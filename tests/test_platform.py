@@ -21,6 +21,9 @@ References and tolerances (parameters read from library/data/robot.json, platfor
   1/2 m_c |v_com|^2 + 1/2 w^T I_c w for the chassis, with the table's values; gravity
   does no work, v_z = 0) has dE/dt = tau_r th_r' + tau_l th_l' to 1e-9 relative at random
   states and along a random-torque run; with no input it stays constant to 1e-9 over 5 s;
+* a rigid body (full inertia, off-centre COM) on a Mount on the platform's w/v ports: the
+  same Platform reference with the combined mass, COM offset d and yaw inertia (its
+  Property 3.2 case, C_bar != 0), 1e-9 relative at random states and torques;
 * the CLI runs robots/platform.bg, and its printed final x_c (10 digits) matches the
   straight-line closed form to 1e-8 relative.
 """
@@ -366,3 +369,86 @@ def test_cli_simulates_the_platform():
     a = 0.8 / (I_W + (M_C + 2 * M_W) * R_V ** 2 / 2)
     x = R_V * a / 2
     assert abs(got - x) <= 1e-8 * x
+
+
+# ---------------------------------------------- a body mounted on the platform
+LOADED = """
+import platform
+import mount
+import rigid_link
+model Loaded {
+    input tau_wheel_r = 0
+    input tau_wheel_l = 0
+    data L = "load.json"
+    DiffDrivePlatform base
+    Mount mnt(R = L.R, p = L.p)
+    RigidLink body(m = L.m, J = L.J, com = L.com, R0 = base.R0 * L.R)
+    Se free : trans3 = [0, 0, 0]
+    body.next -> free
+    Se dr = tau_wheel_r
+    Se dl = tau_wheel_l
+    dr -> base.wheel_r
+    dl -> base.wheel_l
+    base.w -> mnt.parent_w
+    base.v -> mnt.parent_v
+    mnt.w -> body.w
+    mnt.v -> body.origin
+    output x_c = base.x_c
+    output y_c = base.y_c
+    output phi = base.phi
+    output theta_r = base.theta_r
+    output theta_l = base.theta_l
+    output omega_r = base.omega_r
+    output omega_l = base.omega_l
+}
+"""
+
+
+def test_a_body_mounted_off_centre_matches_the_reference_with_a_com_offset(tmp_path):
+    # a rigid body (mass m_b, full inertia J_b) on a Mount at p with a rotation Rz(g) Rx(b):
+    # the platform's w/v ports, the Mount and the coupling; the reference is h11ref's
+    # Platform with the combined mass, COM offset d (on the x_B axis) and yaw inertia
+    rng = np.random.default_rng(9)
+    m_b = 7.0
+    R = _rz(0.7) @ _rx(0.4)
+    com_b = np.array([0.05, 0.02, 0.1])
+    p = np.array([0.2, 0.0, 0.6])
+    p[1] = -(R @ com_b)[1]                               # the body's COM on the x_B axis
+    c_B = p + R @ com_b                                  # its COM in frame B
+    assert abs(c_B[1]) < 1e-15 and c_B[0] > 0.1
+    s = rng.uniform(0.01, 0.05, 3)
+    J_b = m_b * np.diag([s[1] + s[2], s[0] + s[2], s[0] + s[1]])
+    q, _ = np.linalg.qr(rng.normal(size=(3, 3)))
+    J_b = q @ J_b @ q.T
+    (tmp_path / "load.json").write_text(json.dumps(
+        {"m": m_b, "J": J_b.tolist(), "com": com_b.tolist(), "R": R.tolist(), "p": p.tolist()}))
+    (tmp_path / "loaded.bg").write_text(LOADED)
+    system = compile_model(load_model(tmp_path / "loaded.bg"))
+    assert len(system.state_names) == 7
+    model = compile_backend(system, "numpy")
+    mp = Map(system, model)
+    # the combined rigid chassis: mass, COM offset d, yaw inertia about the combined COM
+    m_tot = M_C + m_b
+    d = m_b * c_B[0] / m_tot
+    J_B = R @ J_b @ R.T                                  # the body's inertia, axes of B
+    I_zz = I_C[2, 2] + J_B[2, 2] + M_C * d ** 2 + m_b * (c_B[0] - d) ** 2
+    ref = Platform(PlatformParams(m_c=m_tot, I_c=float(I_zz), m_w=M_W, I_w=I_W, r_v=R_V, b_v=B_V, d=float(d)))
+    worst = 0.0
+    for _ in range(100):
+        qq = np.concatenate([rng.uniform(-2, 2, 2), rng.uniform(-np.pi, np.pi, 3)])
+        zeta, tau = rng.uniform(-10, 10, 2), rng.uniform(-2, 2, 2)
+        qd, zd = mp.rates(qq, zeta, tau)
+        zd_ref = ref.forward(qq, zeta, tau)
+        worst = max(worst, np.max(np.abs(zd - zd_ref)) / np.max(np.abs(zd_ref)))
+        assert np.max(np.abs(qd - ref.S(qq) @ zeta)) <= TOL * np.max(np.abs(zeta))
+    assert worst <= TOL, worst
+
+
+def _rx(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[1.0, 0, 0], [0, c, -s], [0, s, c]])
+
+
+def _rz(a):
+    c, s = np.cos(a), np.sin(a)
+    return np.array([[c, -s, 0.0], [s, c, 0], [0, 0, 1]])
