@@ -82,12 +82,12 @@ class Outputs:
         assert np.abs(y - lin).max() < 1e-12 * (1 + np.abs(y).max()), "outputs not linear in x"
         return self.y0[idx], self.C[idx]
 
-    def state_index(self, name: str) -> int:
-        """The state an output is equal to (a unit row)."""
+    def state_index(self, name: str) -> tuple[int, float]:
+        """The state an output is proportional to (one nonzero in its row): (k, c), y = c x_k."""
         y0, c = self.rows([name])
         k = int(np.argmax(np.abs(c[0])))
-        assert y0[0] == 0 and c[0, k] == 1.0 and np.count_nonzero(c[0]) == 1, name
-        return k
+        assert y0[0] == 0 and np.count_nonzero(c[0]) == 1, name
+        return k, float(c[0, k])
 
     def derivatives(self, x, u):
         return self.model.derivatives(0.0, x, u, self.p)
@@ -325,8 +325,9 @@ def test_upper_body_matches_the_lagrange_reference():
     system = _system("upper_body")
     assert len(system.state_names) == 32                  # q and one rate per joint, no spurious momenta
     out = Outputs(system)
-    qi = [out.state_index(f"q_{j}") for j in UB]
-    wi = [out.state_index(f"w_{j}") for j in UB]
+    qi = [out.state_index(f"q_{j}")[0] for j in UB]
+    wi = [out.state_index(f"w_{j}")[0] for j in UB]
+    assert all(out.state_index(f"{v}_{j}")[1] == 1.0 for v in "qw" for j in UB)
     ti = [system.input_names.index(f"tau_{j}") for j in UB]
     rng = np.random.default_rng(10)
     tau_scale = float(np.abs(ref.gravity(np.full(16, 0.5))).max())
@@ -397,14 +398,19 @@ def moving_start(energy: Energy, seed: int = 4):
     rng = np.random.default_rng(seed)
     names = energy.out.system.state_names
     init = {}
+
+    def put(output, value):
+        k, c = energy.out.state_index(output)
+        init[names[k]] = value / c
+
     for c in energy.spec.coords:
-        if "_lh_l" in c or "_rh_l" in c:     # the little finger follows the ring finger
+        if "h_l" in c:                   # the little finger follows the ring finger
             continue
-        init[names[energy.out.state_index(c)]] = rng.uniform(-0.5, 0.5)
-        init[names[energy.out.state_index("w_" + c[2:])]] = rng.uniform(-1, 1)
+        put(c, rng.uniform(-0.5, 0.5))
+        put("w_" + c[2:], rng.uniform(-1, 1))
     if energy.spec.platform:
-        for w in ("omega_r", "omega_l"):
-            init[names[energy.out.state_index(w)]] = rng.uniform(-2, 2)
+        put("omega_r", rng.uniform(-2, 2))
+        put("omega_l", rng.uniform(-2, 2))
     return init
 
 
@@ -430,3 +436,17 @@ def test_upper_body_energy_is_conserved_without_inputs():
     print(f"upper_body: energy drift over 5 s {rel:.2e}")
     assert rel < RTOL
     assert np.ptp(res["q_w2"]) > 0.1            # it really moved
+
+
+@pytest.mark.parametrize("name", ["mobile_manipulator", "mobile_manipulator_motors"])
+def test_mobile_manipulator_energy_rate_is_the_input_power(name):
+    rel, scale = energy_rate_figure(name)
+    print(f"{name}: dE/dt vs input power {rel:.2e} (scale {scale:.3g} W)")
+    assert rel < RTOL
+
+
+def test_mobile_manipulator_energy_is_conserved_without_inputs():
+    rel, res = energy_drift_figure("mobile_manipulator", backend="c")
+    print(f"mobile_manipulator: energy drift over 5 s {rel:.2e}")
+    assert rel < RTOL
+    assert np.ptp(res["phi"]) > 0.1 and np.ptp(res["q_w2"]) > 0.1     # it really moved
