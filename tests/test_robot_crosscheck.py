@@ -98,13 +98,16 @@ class BondGraphRobot:
         p, m = ref.n_coordinates, ref.n_velocities
         self.rows_q = np.arange(p)
         self.rows_zeta = np.arange(p, p + m)
-        # the state each velocity output is (a unit row), for the implicit form
-        self.zeta_state = []
+        # the state behind each velocity output (a rate, or a momentum such as a wheel's I_w omega):
+        # zeta = D x_s with D diagonal, for the implicit form
+        self.zeta_state, scale = [], []
         for r in self.rows_zeta:
             row = self.C[r]
             k = int(np.argmax(np.abs(row)))
-            assert self.y0[r] == 0 and row[k] == 1.0 and np.count_nonzero(row) == 1, self.names[r]
+            assert self.y0[r] == 0 and np.count_nonzero(row) == 1, self.names[r]
             self.zeta_state.append(k)
+            scale.append(row[k])
+        self.zeta_scale = np.array(scale)
 
     def state(self, q, zeta) -> np.ndarray:
         target = np.concatenate([q, zeta, [q[self.ref.coordinate_names.index(b)] for _, b in self.coupled]])
@@ -119,11 +122,12 @@ class BondGraphRobot:
         return ydot[self.rows_q], ydot[self.rows_zeta]
 
     def implicit_mass_matrix(self, q) -> tuple[np.ndarray, np.ndarray]:
-        """(M, f) of the implicit form at (q, zeta = 0, tau = 0), velocity rows and columns."""
+        """(M, f) of the implicit form at (q, zeta = 0, tau = 0): its rows of the velocity states
+        (the torn equations: generalised forces), its columns scaled to zeta' (der(x_s) = zeta' / D)."""
         m_x, f = self.model.implicit_form(0.0, self.state(q, np.zeros(self.ref.n_velocities)),
                                           np.zeros(self.nu), self.p)
         s = self.zeta_state
-        return m_x[np.ix_(s, s)], f[s]
+        return m_x[np.ix_(s, s)] / self.zeta_scale[None, :], f[s]
 
 
 def _random_point(ref, rng):
