@@ -20,10 +20,10 @@ in the state and determine it (checked).  Torques: tau_j uniform in
 +-(20 M_bar_jj + |F_bar_j|), so that every joint, finger or wheel, gets
 accelerations of the same order.
 
-Point counts: 100 per robot in the default run (25 for the 50- and 56-DOF
-robots); the issue's 1000 for the 16- and 18-DOF robots and 200 for the 50- and
-56-DOF robots (cost: about 0.1 s of reference and bond-graph work per point)
-under ``@pytest.mark.slow``.
+Point counts: 50 for the 16- and 18-DOF robots in the default run; the issue's
+1000 under ``@pytest.mark.slow``, for all four robots, with M_bar and F_bar at
+200 of the 1000 for the 50- and 56-DOF robots (the implicit form costs about
+0.07 s per point there, the accelerations about 0.02 s).
 """
 from __future__ import annotations
 
@@ -40,18 +40,18 @@ from bondgraph.simulate import compile_backend
 ROBOTS = Path(__file__).resolve().parents[1] / "robots"
 TOL = 1e-9
 
-# robot file, reference options, (default points, slow points)
+# robot file: reference options
 CASES = {
-    "upper_body": (dict(platform=False), (100, 1000)),
-    "mobile_manipulator": (dict(), (100, 1000)),
-    "mobile_manipulator_hands": (dict(hands=True), (25, 200)),
-    "assistant": (dict(hands=True, head=True), (25, 200)),
+    "upper_body": dict(platform=False),
+    "mobile_manipulator": dict(),
+    "mobile_manipulator_hands": dict(hands=True),
+    "assistant": dict(hands=True, head=True),
 }
 
 
 @functools.lru_cache(maxsize=None)
 def _reference(name):
-    return MobileManipulator.from_robot(**CASES[name][0])
+    return MobileManipulator.from_robot(**CASES[name])
 
 
 @functools.lru_cache(maxsize=None)
@@ -172,22 +172,17 @@ def _check(fig):
 
 @pytest.mark.parametrize("name", ["upper_body", "mobile_manipulator"])
 def test_pointwise_small_robots(name):
-    _check(crosscheck(name, CASES[name][1][0]))
+    """50 points: about 7 s of CPU each (compiling the robot included)."""
+    _check(crosscheck(name, 50))
 
 
-@pytest.mark.slow  # the issue's 1000 points: about 15 s (16 DOF) and 20 s (18 DOF) of CPU
+@pytest.mark.slow  # the issue's 1000 points: about 15-20 s of CPU each
 @pytest.mark.parametrize("name", ["upper_body", "mobile_manipulator"])
 def test_pointwise_small_robots_1000(name):
-    _check(crosscheck(name, CASES[name][1][1], seed=1))
+    _check(crosscheck(name, 1000, seed=1))
 
 
-@pytest.mark.slow  # compiling the 50/56-DOF robots and 25 points: tens of seconds of CPU
+@pytest.mark.slow  # compiling (about 15 s) and 1000 points, M_bar at 200 of them: 50-60 s of CPU each
 @pytest.mark.parametrize("name", ["mobile_manipulator_hands", "assistant"])
 def test_pointwise_large_robots(name):
-    _check(crosscheck(name, CASES[name][1][0]))
-
-
-@pytest.mark.slow
-@pytest.mark.parametrize("name", ["mobile_manipulator_hands", "assistant"])
-def test_pointwise_large_robots_200(name):
-    _check(crosscheck(name, CASES[name][1][1], seed=1))
+    _check(crosscheck(name, 1000, n_mass=200, seed=1))
