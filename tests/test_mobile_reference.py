@@ -432,3 +432,7 @@ def test_bad_tables_are_reported_at_once():
     del robot["upper_body"]["joints"][3]["inertia"]
     with pytest.raises(ElaborationError, match="row 3: bad or missing field"):
         MobileManipulator.from_dict(robot)
+    robot = copy.deepcopy(ROBOT)
+    robot["neck_mount"]["body"] = "q_w9"
+    with pytest.raises(ElaborationError, match="hand/head entry.*q_w9"):
+        MobileManipulator.from_dict(robot, head=True)

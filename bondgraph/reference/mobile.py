@@ -381,29 +381,36 @@ class MobileManipulator:
             raise ElaborationError(f"robot table needs 'upper_body' and 'platform.waist_mount' ({exc})") from exc
         add_table(ub["joints"], "", root_parent=-1, root_pre=waist)
         index = {j.name: k for k, j in enumerate(joints)}
-        if hand is not None:
-            if finger is None:
-                raise ElaborationError("hands need the finger table (finger.json)")
-            for side, letter in (("right", "r"), ("left", "l")):
-                hm = robot["hand_mounts"][side]
-                palm = mount(hm)
-                ring_coords: list[int] = []
-                for k, fdef in enumerate(hand["fingers"]):
-                    pre = palm @ mount(fdef)
-                    fl = FINGER_LETTERS[k]
-                    rows = finger["joints"]
-                    if fl == "l":  # the little finger follows the ring finger (2.2.2.1)
+
+        def add_hands_and_head() -> None:
+            if hand is not None:
+                if finger is None:
+                    raise ElaborationError("hands need the finger table (finger.json)")
+                for side, letter in (("right", "r"), ("left", "l")):
+                    hm = robot["hand_mounts"][side]
+                    palm = mount(hm)
+                    ring_coords: list[int] = []
+                    for k, fdef in enumerate(hand["fingers"]):
+                        pre = palm @ mount(fdef)
+                        fl = FINGER_LETTERS[k]
+                        rows = finger["joints"]
+                        if fl == "l":  # the little finger follows the ring finger (2.2.2.1)
+                            add_table(rows, f"{letter}h_{fl}:", root_parent=index[hm["body"]], root_pre=pre,
+                                      coord_of=ring_coords)
+                            continue
+                        before = len(names)
                         add_table(rows, f"{letter}h_{fl}:", root_parent=index[hm["body"]], root_pre=pre,
-                                  coord_of=ring_coords)
-                        continue
-                    before = len(names)
-                    add_table(rows, f"{letter}h_{fl}:", root_parent=index[hm["body"]], root_pre=pre,
-                              name_of=lambda nm, fl=fl: f"{letter}h_{fl}{nm[1:] if nm.startswith('q') else nm}")
-                    if fl == "r":
-                        ring_coords = list(range(before, len(names)))
-        if head:
-            nm = robot["neck_mount"]
-            add_table(robot["head"]["joints"], "", root_parent=index[nm["body"]], root_pre=mount(nm))
+                                  name_of=lambda nm, h=f"{letter}h_{fl}": h + (nm[1:] if nm.startswith("q") else nm))
+                        if fl == "r":
+                            ring_coords = list(range(before, len(names)))
+            if head:
+                nm = robot["neck_mount"]
+                add_table(robot["head"]["joints"], "", root_parent=index[nm["body"]], root_pre=mount(nm))
+
+        try:
+            add_hands_and_head()
+        except (KeyError, TypeError, IndexError) as exc:
+            raise ElaborationError(f"robot table: bad or missing hand/head entry ({exc!r})") from exc
         if diags:
             raise ElaborationError(diagnostics=diags)
         return cls(joints, bodies, coords, names,
@@ -449,16 +456,10 @@ class MobileManipulator:
             g[:, self._mounted] = self._pre[self._mounted] @ g[:, self._mounted]
         frames = np.empty_like(g)
         base = self._base(qb)
-        for level in self._levels:
+        for level in self._levels:  # level 0: the roots (on B); every later level has parents
             parents = self._parent[level]
-            root = parents < 0
-            if root.all():
-                frames[:, level] = base[:, None] @ g[:, level]
-            elif not root.any():
-                frames[:, level] = frames[:, parents] @ g[:, level]
-            else:
-                for i, par in zip(level, parents):
-                    frames[:, i] = (base if par < 0 else frames[:, par]) @ g[:, i]
+            parent = base[:, None] if parents[0] < 0 else frames[:, parents]
+            frames[:, level] = parent @ g[:, level]
         return frames
 
     def _base_twist(self, qb: NDArray, qd: NDArray) -> tuple[NDArray, NDArray]:
