@@ -450,3 +450,11 @@ def test_mobile_manipulator_energy_is_conserved_without_inputs():
     print(f"mobile_manipulator: energy drift over 5 s {rel:.2e}")
     assert rel < RTOL
     assert np.ptp(res["phi"]) > 0.1 and np.ptp(res["q_w2"]) > 0.1     # it really moved
+
+
+@pytest.mark.slow     # about NN s of CPU: the NumPy programs of 111 and 123 states
+@pytest.mark.parametrize("name", ["mobile_manipulator_hands", "assistant"])
+def test_big_robots_energy_rate_is_the_input_power(name):
+    rel, scale = energy_rate_figure(name, stop=0.1)
+    print(f"{name}: dE/dt vs input power {rel:.2e} (scale {scale:.3g} W)")
+    assert rel < RTOL
