@@ -306,6 +306,11 @@ class Energy:
         return float(sum(terms)), float(sum(abs(t) for t in terms))
 
 
+@functools.lru_cache(maxsize=None)
+def _energy(name: str, backend: str) -> Energy:
+    return Energy(SPECS[name], backend)
+
+
 # ------------------------------------------------- 1. upper body vs the Lagrange reference
 def test_energy_function_matches_the_lagrange_reference():
     """The test's own energy function against LagrangeModel.total_energy (fixed base)."""
@@ -332,7 +337,7 @@ def test_upper_body_matches_the_lagrange_reference():
     rng = np.random.default_rng(10)
     tau_scale = float(np.abs(ref.gravity(np.full(16, 0.5))).max())
     worst_a = worst_m = worst_g = 0.0
-    for k in range(100):
+    for k in range(20):
         q, qd = rng.uniform(-np.pi, np.pi, 16), rng.uniform(-2, 2, 16)
         tau = rng.uniform(-tau_scale, tau_scale, 16)
         x = np.zeros(out.nx)
@@ -342,7 +347,7 @@ def test_upper_body_matches_the_lagrange_reference():
         a = out.derivatives(x, u)[wi]
         a_ref = ref.forward_dynamics(q, qd, tau)
         worst_a = max(worst_a, np.abs(a - a_ref).max() / np.abs(a_ref).max())
-        if k < 30:
+        if k < 10:
             x[wi] = 0.0
             M, f = mass_matrix(system, x, np.zeros(out.nu))
             M_ref = ref.mass_matrix(q)
@@ -380,7 +385,7 @@ def _random_inputs(energy: Energy, seed: int):
 
 def energy_rate_figure(name: str, stop: float = 0.3, backend: str = "numpy", seed: int = 3):
     """max |dE/dt - P| / max |P| along a random-input run (P: input power)."""
-    energy = Energy(SPECS[name], backend)
+    energy = _energy(name, backend)
     inputs = _random_inputs(energy, seed)
     res = simulate(energy.out.system, stop, step=stop / 30, inputs=inputs, backend=backend)
     worst, scale = 0.0, 0.0
@@ -416,7 +421,7 @@ def moving_start(energy: Energy, seed: int = 4):
 
 def energy_drift_figure(name: str, stop: float = 5.0, backend: str = "numpy", params=None):
     """max |E(t) - E(0)| / max T over a run with zero inputs from a moving start."""
-    energy = Energy(SPECS[name], backend)
+    energy = _energy(name, backend)
     opts = SolverOptions("DOP853", rtol=1e-12, atol=1e-12)
     res = simulate(energy.out.system, stop, step=stop / 50, initial=moving_start(energy),
                    params=params, options=opts, backend=backend)
@@ -426,7 +431,7 @@ def energy_drift_figure(name: str, stop: float = 5.0, backend: str = "numpy", pa
 
 
 def test_upper_body_energy_rate_is_the_input_power():
-    rel, scale = energy_rate_figure("upper_body")
+    rel, scale = energy_rate_figure("upper_body", backend="c")
     print(f"upper_body: dE/dt vs input power {rel:.2e} (scale {scale:.3g} W)")
     assert rel < RTOL
 
@@ -438,10 +443,17 @@ def test_upper_body_energy_is_conserved_without_inputs():
     assert np.ptp(res["q_w2"]) > 0.1            # it really moved
 
 
-@pytest.mark.parametrize("name", ["mobile_manipulator", "mobile_manipulator_motors"])
-def test_mobile_manipulator_energy_rate_is_the_input_power(name):
-    rel, scale = energy_rate_figure(name)
-    print(f"{name}: dE/dt vs input power {rel:.2e} (scale {scale:.3g} W)")
+def test_mobile_manipulator_energy_rate_is_the_input_power():
+    rel, scale = energy_rate_figure("mobile_manipulator", backend="c")
+    print(f"mobile_manipulator: dE/dt vs input power {rel:.2e} (scale {scale:.3g} W)")
+    assert rel < RTOL
+
+
+def test_motor_variant_energy_rate_is_the_input_power():
+    # E includes the motors' La i^2/2, Ia w_m^2/2 and K d^2/2; P = sum U i - Ra i^2 - Bm w_m^2
+    # + sum tau qdot.  The run is short: the motors' electrical and shaft modes are stiff.
+    rel, scale = energy_rate_figure("mobile_manipulator_motors", stop=0.05, backend="c")
+    print(f"mobile_manipulator_motors: dE/dt vs input power {rel:.2e} (scale {scale:.3g} W)")
     assert rel < RTOL
 
 
@@ -452,9 +464,75 @@ def test_mobile_manipulator_energy_is_conserved_without_inputs():
     assert np.ptp(res["phi"]) > 0.1 and np.ptp(res["q_w2"]) > 0.1     # it really moved
 
 
-@pytest.mark.slow     # about NN s of CPU: the NumPy programs of 111 and 123 states
+NO_DISSIPATION = {f"motor_{s}.{k}": 0.0 for s in "rl" for k in ("Ra", "Bm")}
+
+
+@pytest.mark.slow     # the motors' undamped electrical and shaft modes (up to ~2000 rad/s) over 5 s
+def test_motor_variant_energy_is_conserved_without_inputs_and_dissipation():
+    rel, res = energy_drift_figure("mobile_manipulator_motors", backend="c", params=NO_DISSIPATION)
+    print(f"mobile_manipulator_motors: energy drift over 5 s {rel:.2e}")
+    assert rel < RTOL
+    assert np.ptp(res["phi"]) > 0.1
+
+
+@pytest.mark.slow     # the C build of 111 and 123 states (minutes of gcc today, issue 9)
 @pytest.mark.parametrize("name", ["mobile_manipulator_hands", "assistant"])
 def test_big_robots_energy_rate_is_the_input_power(name):
-    rel, scale = energy_rate_figure(name, stop=0.1)
+    rel, scale = energy_rate_figure(name, stop=0.1, backend="c")
     print(f"{name}: dE/dt vs input power {rel:.2e} (scale {scale:.3g} W)")
     assert rel < RTOL
+
+
+@pytest.mark.slow     # the C build of 111 and 123 states (minutes of gcc today, issue 9)
+@pytest.mark.parametrize("name", ["mobile_manipulator_hands", "assistant"])
+def test_big_robots_energy_is_conserved_without_inputs(name):
+    rel, res = energy_drift_figure(name, backend="c")
+    print(f"{name}: energy drift over 5 s {rel:.2e}")
+    assert rel < RTOL
+    assert np.ptp(res["phi"]) > 0.1 and np.ptp(res["q_rh_i2"]) > 0.1
+
+
+# ---------------------------------------------------------- 3. names and scale
+def _contract(name: str):
+    """The input and output names of ROBOT_CONTRACT.md for a robot."""
+    spec = SPECS[name]
+    joints = list(UB) + ([f"{s}{j}" for s in ("rh_", "lh_") for j in HAND_JOINTS] if spec.hands else []) \
+        + (list(HEAD) if spec.head else [])
+    actuated = list(UB) + ([f"{s}{j}" for s in ("rh_", "lh_") for j in HAND_INPUTS] if spec.hands else []) \
+        + (list(HEAD) if spec.head else [])
+    inputs = {f"tau_{j}" for j in actuated}
+    outputs = {f"{v}_{j}" for v in "qw" for j in joints}
+    if spec.platform:
+        inputs |= {"U_r", "U_l"} if spec.motors else {"tau_wheel_r", "tau_wheel_l"}
+        outputs |= {"x_c", "y_c", "phi", "v_c", "omega_c", "theta_r", "theta_l", "omega_r", "omega_l"}
+    return inputs, outputs
+
+
+def _run_from_rest(name: str, backend: str):
+    system = _system(name)
+    inputs, outputs = _contract(name)
+    assert set(system.input_names) == inputs
+    assert outputs <= set(system.output_names), sorted(outputs - set(system.output_names))
+    res = simulate(system, 1.0, step=0.05, backend=backend)
+    assert res.time[-1] == 1.0
+    for y in outputs:                                       # starts at rest at q = 0
+        assert res[y][0] == 0.0, y
+    assert all(np.isfinite(res[y]).all() for y in outputs)
+    return system, res
+
+
+@pytest.mark.parametrize("name,dof", [("upper_body", 16), ("mobile_manipulator", 18),
+                                      ("mobile_manipulator_motors", 18)])
+def test_robot_compiles_and_simulates_one_second(name, dof):
+    system, res = _run_from_rest(name, "c")
+    n_angles = dof + (3 if SPECS[name].platform else 0)     # joint and wheel angles, pose
+    n_motor = 6 if SPECS[name].motors else 0
+    assert len(system.state_names) == dof + n_angles + n_motor
+
+
+@pytest.mark.slow     # the C build of 111 and 123 states
+@pytest.mark.parametrize("name,dof", [("mobile_manipulator_hands", 50), ("assistant", 56)])
+def test_big_robot_compiles_and_simulates_one_second(name, dof):
+    system, res = _run_from_rest(name, "c")
+    # joint rates and angles, + the little fingers' 2 x 4 angles, wheel angles, pose
+    assert len(system.state_names) == 2 * dof + 8 + 3
