@@ -13,7 +13,7 @@ def test_there_are_notebooks():
     assert NOTEBOOKS, "no notebooks found"
 
 
-@pytest.mark.slow  # the finger notebook runs the closed-loop crosscheck (about 40 s of CPU)
+@pytest.mark.slow  # finger: the closed-loop crosscheck (about 40 s of CPU); mobile_manipulator: a 4 s drive of the 18-DOF robot (about 25 s with its C build)
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=[p.name for p in NOTEBOOKS])
 def test_notebook_executes(path, tmp_path, monkeypatch):
     import os
