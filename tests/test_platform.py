@@ -24,6 +24,11 @@ References and tolerances (parameters read from library/data/robot.json, platfor
 * a rigid body (full inertia, off-centre COM) on a Mount on the platform's w/v ports: the
   same Platform reference with the combined mass, COM offset d and yaw inertia (its
   Property 3.2 case, C_bar != 0), 1e-9 relative at random states and torques;
+* velocity sources on the wheels (ramps): the drive torques are M_bar zeta' of the closed
+  form and phi = r_v/b_v (th_r - th_l), 1e-9 relative;
+* both wheels through DCMotors (`motor.load ->| base.wheel_r fixed`) with one voltage: a
+  straight line (phi < 1e-12, equal rates) at the motor's no-load speed
+  Km U / (Ra Bm + Km^2) / kr after 25 mechanical time constants, 1e-6 relative;
 * the CLI runs robots/platform.bg, and its printed final x_c (10 digits) matches the
   straight-line closed form to 1e-8 relative.
 """
@@ -452,3 +457,56 @@ def _rx(a):
 def _rz(a):
     c, s = np.cos(a), np.sin(a)
     return np.array([[c, -s, 0.0], [s, c, 0], [0, 0, 1]])
+
+
+# ----------------------------------------------------- other drives of the wheels
+def _platform_with(tmp_path, name, body):
+    path = tmp_path / f"{name}.bg"
+    path.write_text(f"import platform\nimport dc_motor\nmodel {name} {{\n    DiffDrivePlatform base\n{body}\n}}\n")
+    return compile_model(load_model(path))
+
+
+def test_velocity_sources_need_the_reduced_inertia_torques(tmp_path):
+    # wheel rates imposed as ramps: the drive torques are the inverse dynamics M_bar zeta'
+    alpha = np.array([3.0, -1.0])
+    system = _platform_with(tmp_path, "Flow", f"""
+    Sf sr = {alpha[0]} * t
+    Sf sl = {alpha[1]} * t
+    sr -> base.wheel_r
+    sl -> base.wheel_l
+    output tau_r = effort(sr)
+    output tau_l = effort(sl)
+    output phi = base.phi
+""")
+    res = simulate(system, 1.0, step=0.1, options=TIGHT, backend="numpy")
+    tau = MBAR @ alpha
+    for k, name in enumerate(("tau_r", "tau_l")):
+        assert np.max(np.abs(res[name] - tau[k])) <= TOL * np.max(np.abs(tau)), name
+    # and the heading is the closed form r/b (theta_r - theta_l)
+    phi = R_V / B_V * (alpha[0] - alpha[1]) * res.time ** 2 / 2
+    assert np.max(np.abs(res["phi"] - phi)) <= TOL * np.max(np.abs(phi))
+
+
+def test_dc_motors_drive_the_platform_to_the_motor_steady_speed(tmp_path):
+    # both wheels through DCMotors with the same voltage: a straight line at the no-load speed
+    # Km U / (Ra Bm + Km^2) / kr (the platform has no friction; the motors' Bm is the only drag)
+    system = _platform_with(tmp_path, "Motors", """
+    input U = 6 V
+    DCMotor mr(U = U)
+    DCMotor ml(U = U)
+    mr.load ->| base.wheel_r fixed
+    ml.load ->| base.wheel_l fixed
+    output omega_r = base.omega_r
+    output omega_l = base.omega_l
+    output phi = base.phi
+""")
+    RA, KM, BM, KR = 1.2, 0.05, 1e-6, 100.0        # the DCMotor defaults (library/dc_motor.bg)
+    U = 6.0
+    w_ss = KM * U / (RA * BM + KM ** 2) / KR
+    # slowest mechanical time constant: inertia referred to the rotor over the back-EMF damping
+    J_eq = 1.2e-5 + (MBAR[0, 0] + MBAR[0, 1]) / KR ** 2
+    T = J_eq / (BM + KM ** 2 / RA)
+    res = simulate(system, 25 * T, step=T, options=SolverOptions("LSODA", 1e-10, 1e-13), backend="numpy")
+    assert abs(res["omega_r"][-1] - w_ss) <= 1e-6 * w_ss
+    assert np.max(np.abs(res["omega_r"] - res["omega_l"])) <= 1e-12 * w_ss
+    assert np.max(np.abs(res["phi"])) <= 1e-12
