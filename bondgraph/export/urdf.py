@@ -1,0 +1,698 @@
+"""URDF export: the kinematic and inertial tree of a mechanical bond graph.
+
+Stage: :class:`~bondgraph.model.Model` (the flat graph) in, URDF text out
+(``bondgraph export-urdf FILE -o robot.urdf``).
+
+The flat model keeps no component types, so the tree is recovered from the
+bond graph itself, by what its elements do to velocities; no element name
+is needed and any arrangement of the library parts (``RevoluteJoint``,
+``RigidLink``, ``MDHChain``, ``MDHTree``, ``PalmMount``, ``Mount``, ...) or
+of hand-built equivalents is read the same way.
+
+Method (evaluated at q = 0, every integrator at zero)
+------------------------------------------------------
+Every bond flow of the mechanical part is labelled as a linear function of
+the twist xi_k = (w_k, v_k) of one body k (angular velocity and velocity of
+its origin, both in its own frame) and of the joint rates::
+
+    f = A xi_k + sum_j c_j qd_j        (A: dim x 6, c_j: dim)
+
+* seeds: a zero ``Sf`` on a ``rot3`` (``trans3``) bond is the fixed base,
+  A = [I 0] ([0 I]); a ``TF`` from a scalar flow to a 3-vector (the joint
+  axis, ``RevoluteJoint.axis``) makes its scalar flow a new joint rate;
+* 1-junctions copy the label, 0-junctions add labels (signed by the bond
+  directions), a TF multiplies by its modulus (a modulated TF, such as the
+  joint rotation R(q)^T, by its value at q = 0);
+* an angular velocity A = [R^T 0] plus one joint rate c = axis is a new body
+  whose frame has orientation R in its parent; its origin is the parent
+  point whose velocity is first added to the new body's (the joint frame's
+  origin, ``RevoluteJoint.v``), so the joint is the URDF joint with
+  ``origin`` (that point, R) and ``axis``;
+* a scalar TF between two joint rates (the hand's ring/little coupling)
+  makes a ``mimic`` joint;
+* every ``I`` element on a labelled 3-vector bond adds A^T M A to its body's
+  spatial inertia, from which mass, COM and inertia about the COM (link
+  frame, URDF convention) follow;
+* gravity: the 3-vector ``Se`` forces on a body are checked to be m g, with
+  the same g in the base frame for every body; a fixed ``world`` joint turns
+  the base so that g points along -z (the URDF convention).
+
+Checks made on the way: a modulated rotation must be R(0) Rot(axis, q) in
+its joint angle q (else the URDF joint would be a different one), labels met
+twice must agree (no closed loops), and every mass must belong to a body of
+the tree.  Anything else is a located :class:`~bondgraph.errors.ExportError`.
+
+Not in the URDF: joint limits (the model has none: joints are
+``continuous``), rotor inertias on joint drives, springs and dampers.  A
+mobile base (``DiffDrivePlatform``) is refused for now (see docs/cli.md).
+"""
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+from xml.sax.saxutils import quoteattr
+
+import numpy as np
+import sympy as sp
+
+from ..errors import ExportError
+from ..model import Bond, Element, Model
+
+__all__ = ["UrdfTree", "urdf_tree", "export_urdf", "write_urdf"]
+
+TOL = 1e-9
+
+
+@dataclass
+class _Label:
+    body: int | None               # None: joint rates only
+    A: np.ndarray                  # dim x 6, on the body's twist
+    c: dict                        # leader joint index -> dim vector
+    src: frozenset = frozenset()   # axis TFs whose joint rate is in c
+
+    def close(self, other: "_Label") -> bool:
+        if self.body != other.body:
+            return False
+        scale = max(1.0, np.abs(self.A).max(), np.abs(other.A).max())
+        if np.abs(self.A - other.A).max() > TOL * scale:
+            return False
+        for k in set(self.c) | set(other.c):
+            a = self.c.get(k, 0 * self.A[:, 0])
+            b = other.c.get(k, 0 * self.A[:, 0])
+            if np.abs(a - b).max() > TOL * scale:
+                return False
+        return True
+
+
+@dataclass
+class UrdfJoint:
+    name: str
+    axis: np.ndarray               # in the child link frame
+    leader: int                    # index of the joint whose rate drives it
+    multiplier: float              # qd = multiplier * qd_leader (1 for a leader)
+    element: Element               # the axis TF
+    leads: bool = True             # its own rate (not a mimic)
+    integrator: str | None = None
+
+
+@dataclass
+class UrdfBody:
+    name: str
+    parent: int | None
+    R: np.ndarray                  # orientation in the parent frame
+    p: np.ndarray | None           # origin in the parent frame
+    joint: UrdfJoint | None
+    inertia: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
+    wrench: np.ndarray = field(default_factory=lambda: np.zeros(6))
+    members: list = field(default_factory=list)
+
+
+@dataclass
+class UrdfTree:
+    """The recovered tree: bodies[0] is the fixed base; gravity in its frame."""
+
+    name: str
+    bodies: list
+    gravity: np.ndarray | None
+    skipped: list
+
+
+def _fail(message: str, where=None):
+    span = getattr(where, "span", None) if where is not None else None
+    raise ExportError(message, span=span)
+
+
+class _Numbers:
+    """Numeric values of element moduli with every integrator at a given value."""
+
+    def __init__(self, model: Model):
+        self.model = model
+        self.base = {p.symbol: sp.Float(p.value) for p in model.parameters.values()}
+        self.int_syms = {}
+        for it in model.integrators.values():
+            syms = it.symbol if isinstance(it.symbol, sp.MatrixBase) else [it.symbol]
+            for s in syms:
+                self.int_syms[s] = it.name
+        self.at({})
+
+    def at(self, q: dict) -> None:
+        sub = dict(self.base)
+        for s in self.int_syms:
+            sub[s] = sp.Float(q.get(s, 0.0))
+        for syms, exprs, _ in self.model.definitions.values():
+            vals = exprs.xreplace(sub)
+            for s, v in zip(syms, vals):
+                sub[s] = v
+        self.sub = sub
+
+    def matrix(self, el: Element, what: str = "modulus") -> np.ndarray:
+        v = el.value.xreplace(self.sub)
+        try:
+            return np.array(v.evalf(), dtype=float)
+        except (TypeError, ValueError):
+            free = sorted(str(s) for s in v.free_symbols)[:3]
+            _fail(f"the {what} of {el.kind} '{el.name}' is not constant in the mechanical tree "
+                  f"(depends on {', '.join(free)})", el)
+
+    def depends(self, el: Element) -> set:
+        """The integrators the element's value depends on (through signals)."""
+        out, stack, seen = set(), list(el.value.free_symbols), set()
+        defs = {}
+        for syms, exprs, _ in self.model.definitions.values():
+            for s, e in zip(syms, exprs):
+                defs[s] = e
+        while stack:
+            s = stack.pop()
+            if s in seen:
+                continue
+            seen.add(s)
+            if s in self.int_syms:
+                out.add(s)
+            elif s in defs:
+                stack.extend(defs[s].free_symbols)
+        return out
+
+
+def _skew(r) -> np.ndarray:
+    x, y, z = r
+    return np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+
+
+def _unskew(m) -> np.ndarray:
+    return np.array([m[2, 1] - m[1, 2], m[0, 2] - m[2, 0], m[1, 0] - m[0, 1]]) / 2
+
+
+def _rot(axis, angle) -> np.ndarray:
+    a = np.asarray(axis, float)
+    K = _skew(a)
+    return np.eye(3) + math.sin(angle) * K + (1 - math.cos(angle)) * K @ K
+
+
+def _is_rotation(m) -> bool:
+    return m.shape == (3, 3) and np.abs(m.T @ m - np.eye(3)).max() < 1e-9 and np.linalg.det(m) > 0
+
+
+class _Builder:
+    def __init__(self, model: Model):
+        self.m = model
+        self.num = _Numbers(model)
+        self.labels: dict[int, _Label] = {}
+        self.bodies: list[UrdfBody] = []
+        self.joints: list[UrdfJoint] = []      # leaders and followers, in order of discovery
+        self.work: list[Element] = []
+        self.modulated: list = []              # (TF, output bond)
+        self.tf_vals: dict[str, np.ndarray] = {}
+
+    # -------------------------------------------------------------- labels
+    def tf(self, el: Element) -> np.ndarray:
+        if el.name not in self.tf_vals:
+            self.tf_vals[el.name] = self.num.matrix(el)
+            if self.num.depends(el):
+                self.modulated.append(el)
+        return self.tf_vals[el.name]
+
+    def assign(self, b: Bond, lab: _Label, where: Element) -> None:
+        lab = self.birth(lab, where)
+        old = self.labels.get(b.index)
+        if old is not None:
+            if not self.agree(old, lab):
+                _fail(f"'{where.name}': the velocities around it close a kinematic loop or "
+                      "constrain the tree (two different velocities on one bond); a URDF tree "
+                      "cannot hold it", where)
+            return
+        self.labels[b.index] = lab
+        self.work.append(b.tail.element)
+        self.work.append(b.head.element)
+
+    def agree(self, a: _Label, b: _Label) -> bool:
+        try:
+            x, y = self.common([a, b])
+        except ExportError:
+            return False
+        return x.close(y)
+
+    def path(self, k: int | None) -> list:
+        out = []
+        while k is not None:
+            out.append(k)
+            k = self.bodies[k].parent
+        return out[::-1]
+
+    def common(self, labs: list) -> list:
+        """The labels re-expressed on the deepest body (all on one branch)."""
+        bodies = [lab.body for lab in labs if lab.body is not None]
+        if not bodies:
+            return labs
+        deep = max(bodies, key=lambda k: len(self.path(k)))
+        chain = self.path(deep)
+        out = []
+        for lab in labs:
+            if lab.body is None or lab.body == deep:
+                out.append(lab)
+                continue
+            if lab.body not in chain:
+                raise ExportError("velocities of two bodies on different branches are added")
+            for k in chain[chain.index(lab.body) + 1:]:
+                lab = self.down(lab, k)
+            out.append(lab)
+        return out
+
+    def down(self, lab: _Label, k: int) -> _Label:
+        """A label on body k's parent, re-expressed on body k."""
+        body = self.bodies[k]
+        R = body.R
+        right = lab.A[:, 3:]
+        if body.p is None:
+            if np.abs(right).max() < TOL:
+                p = np.zeros(3)
+            else:
+                if right.shape[0] != 3 or not _is_rotation(right.T):
+                    raise ExportError("a point velocity expressed in a turned frame")
+                # A = Q [skew(r)^T, I]: the parent point r, the joint frame's origin
+                body.p = _unskew((right.T @ lab.A[:, :3]).T)
+                p = body.p
+        else:
+            p = body.p
+        X = np.zeros((6, 6))
+        X[:3, :3] = R.T
+        X[3:, :3] = R.T @ _skew(p).T
+        X[3:, 3:] = R.T
+        Xi = np.linalg.inv(X)
+        A = lab.A @ Xi
+        c = {j: v.copy() for j, v in lab.c.items()}
+        jt = body.joint
+        S = np.concatenate([jt.axis * jt.multiplier, np.zeros(3)])
+        c[jt.leader] = c.get(jt.leader, np.zeros(A.shape[0])) - A @ S
+        c = {j: v for j, v in c.items() if np.abs(v).max() > TOL}
+        return _Label(k, A, c, lab.src - {jt.element.name})
+
+    def birth(self, lab: _Label, where: Element) -> _Label:
+        """An angular velocity [R^T 0] xi_k + axis qd: a new body."""
+        if lab.body is None or not lab.c or lab.A.shape[0] != 3:
+            return lab
+        if np.abs(lab.A[:, 3:]).max() > TOL or not _is_rotation(lab.A[:, :3]):
+            return lab
+        if len(lab.src) != 1 or len(lab.c) != 1:
+            _fail(f"'{where.name}': two joint rates add on one angular velocity; give each joint "
+                  "its own body (a massless link) to export it", where)
+        (leader, vec), = lab.c.items()
+        axis_el = self.m.elements[next(iter(lab.src))]
+        b1 = axis_el.ports[0].bond
+        s1 = 1.0 if b1.points_into(axis_el) else -1.0
+        mult = s1 * float(self.labels[b1.index].c[leader][0])
+        axis = vec / mult
+        if abs(np.linalg.norm(axis) - 1) > 1e-9:
+            _fail(f"the joint axis of '{axis_el.name}' is not a unit vector ({axis.tolist()}): "
+                  "a URDF joint cannot hold a gear ratio on its axis", axis_el)
+        jt = UrdfJoint("", axis, leader, mult, axis_el, axis_el is self.joints[leader])
+        self.bodies.append(UrdfBody("", lab.body, lab.A[:, :3].T, None, jt))
+        return _Label(len(self.bodies) - 1, np.hstack([np.eye(3), np.zeros((3, 3))]), {})
+
+    # ---------------------------------------------------------- propagate
+    def run(self) -> None:
+        while self.work:
+            el = self.work.pop()
+            if el.kind in ("0", "1"):
+                self.junction(el)
+            elif el.kind == "TF":
+                self.two_port(el)
+
+    def junction(self, el: Element) -> None:
+        bonds = el.bonds
+        known = [b for b in bonds if b.index in self.labels]
+        if not known:
+            return
+        if el.kind == "1":
+            lab = self.labels[known[0].index]
+            for b in bonds:
+                self.assign(b, lab, el)
+            return
+        unknown = [b for b in bonds if b.index not in self.labels]
+        if len(unknown) != 1:
+            return
+        u = unknown[0]
+        sign = {b.index: (1.0 if b.points_into(el) else -1.0) for b in bonds}
+        labs = [self.labels[b.index] for b in known]
+        try:
+            labs = self.common(labs)
+        except ExportError as e:
+            _fail(f"'{el.name}': {e.message}", el)
+        body = next((x.body for x in labs if x.body is not None), None)
+        A = np.zeros((el.dim, 6))
+        c: dict = {}
+        src = frozenset()
+        for b, lab in zip(known, labs):
+            s = -sign[b.index] / sign[u.index]
+            A = A + s * lab.A
+            for j, v in lab.c.items():
+                c[j] = c.get(j, 0) + s * v
+            src = src | lab.src
+        c = {j: v for j, v in c.items() if np.abs(v).max() > TOL}
+        self.assign(u, _Label(body, A, c, src), el)
+
+    def two_port(self, el: Element) -> None:
+        b1, b2 = el.ports[0].bond, el.ports[1].bond
+        if b1 is None or b2 is None:
+            return
+        M = self.tf(el)
+        s1 = 1.0 if b1.points_into(el) else -1.0
+        s2 = 1.0 if not b2.points_into(el) else -1.0
+        if b1.index in self.labels and b2.index not in self.labels:
+            lab = self.labels[b1.index]
+            k = s1 * s2
+            src = lab.src | ({el.name} if M.shape == (3, 1) else frozenset())
+            out = _Label(lab.body, k * M @ lab.A, {j: k * M @ v for j, v in lab.c.items()}, src)
+            if lab.body is None and not out.c:
+                return
+            self.assign(b2, out, el)
+        elif b2.index in self.labels and b1.index not in self.labels:
+            if M.shape[0] != M.shape[1] or abs(np.linalg.det(M)) < 1e-12:
+                return
+            Mi = np.linalg.inv(M)
+            lab = self.labels[b2.index]
+            k = s1 * s2
+            self.assign(b1, _Label(lab.body, k * Mi @ lab.A, {j: k * Mi @ v for j, v in lab.c.items()},
+                                   lab.src), el)
+
+    # --------------------------------------------------------------- seeds
+    def seed(self) -> None:
+        els = list(self.m.elements.values())
+        base = [e for e in els if e.kind == "Sf" and e.dim == 3 and e.bonds
+                and (e.domain or e.ports[0].domain) in ("rot3", "trans3")]
+        zero = {e.name: np.abs(self.num.matrix(e, "value")).max() < TOL for e in base}
+        for e in base:
+            if not zero[e.name]:
+                _fail(f"'{e.name}' prescribes a moving base; export-urdf needs a fixed base "
+                      "(zero velocity sources, FixedBase) or nothing", e)
+        rot = [e for e in base if (e.domain or e.ports[0].domain) == "rot3"]
+        lin = [e for e in base if (e.domain or e.ports[0].domain) == "trans3"]
+        if len(rot) > 1 or len(lin) > 1:
+            _fail(f"several fixed bases ({', '.join(e.name for e in rot + lin)}); export-urdf "
+                  "needs one (bond every tree to the same FixedBase)", (rot + lin)[1])
+        name = (rot or lin)[0].name.rpartition(".")[0] if rot or lin else ""
+        self.bodies.append(UrdfBody(name or "base", None, np.eye(3), np.zeros(3), None))
+        for e, A in ((rot, np.hstack([np.eye(3), np.zeros((3, 3))])),
+                     (lin, np.hstack([np.zeros((3, 3)), np.eye(3)]))):
+            for x in e:   # the base's (zero) twist, whatever the bond's direction
+                self.assign(x.bonds[0], _Label(0, A, {}), x)
+        self.run()
+        for el in els:
+            if el.kind != "TF" or el.value is None or el.value.shape != (3, 1):
+                continue
+            b = el.ports[0].bond
+            if b is None or el.ports[1].bond is None or b.index in self.labels:
+                continue
+            self.joints.append(el)
+            leader = len(self.joints) - 1
+            s = 1.0 if b.points_into(el) else -1.0   # the joint rate along the TF's input
+            self.assign(b, _Label(None, np.zeros((1, 6)), {leader: np.array([s])}), el)
+            self.run()
+
+
+def _integrator_of(model: Model, b: "_Builder", jt: UrdfJoint):
+    """The integrator of the joint angle (d/dt = a flow of the joint's drive) and its
+    rate on the leader's rate, or (None, 0)."""
+    b1 = jt.element.ports[0].bond
+    drive = b1.tail.element if b1.head.element is jt.element else b1.head.element
+    bonds = {bd.flow[0]: bd for bd in [b1] + drive.bonds if bd.dim == 1}
+    for it in model.integrators.values():
+        bd = bonds.get(it.expr) if isinstance(it.expr, sp.Symbol) else None
+        lab = b.labels.get(bd.index) if bd is not None else None
+        if lab is not None and lab.body is None and set(lab.c) == {jt.leader}:
+            return it, float(lab.c[jt.leader][0])
+    return None, 0.0
+
+
+def urdf_tree(model: Model) -> UrdfTree:
+    """Recover the kinematic and inertial tree of ``model`` (see the module docstring)."""
+    b = _Builder(model)
+    b.seed()
+    if len(b.bodies) == 1:
+        _fail(f"model '{model.name}' has no mechanical tree: no revolute joint (a TF from a joint "
+              "rate to a rot3 angular velocity) on a fixed base (zero rot3/trans3 flow sources, "
+              "FixedBase); export-urdf exports RevoluteJoint/RigidLink trees (MDHChain, MDHTree, "
+              "Finger, Hand)", model)
+    skipped = []
+    # inertias and forces
+    for el in model.elements.values():
+        if el.kind not in ("I", "Se") or not el.bonds:
+            continue
+        bond = el.bonds[0]
+        lab = b.labels.get(bond.index)
+        if lab is None:
+            if el.kind == "I" and el.dim == 3:
+                _fail(f"'{el.name}' is a 3-D inertia not connected to the tree on the fixed base "
+                      "(a free or mobile body); export-urdf cannot place it", el)
+            continue
+        if lab.c:
+            if lab.body is None:
+                if el.kind == "I" and el.dim == 3:
+                    _fail(f"'{el.name}' moves with joint rates but belongs to no body on the fixed "
+                          "base: a mobile base (DiffDrivePlatform) is not exported yet", el)
+                if el.kind == "I":
+                    skipped.append(f"{el.name}: inertia on a joint drive (rotor), not in URDF")
+                continue
+            _fail(f"'{el.name}' does not move with one rigid body of the tree", el)
+        if el.kind == "I":
+            if el.law is not None or el.value is None:
+                _fail(f"'{el.name}' has a nonlinear law: export-urdf needs a constant inertia", el)
+            M = b.num.matrix(el, "inertance")
+            b.bodies[lab.body].inertia += lab.A.T @ M @ lab.A
+            b.bodies[lab.body].members.append(el.name)
+        else:
+            e = b.num.matrix(el, "value").reshape(-1)
+            if np.abs(e).max() == 0:
+                continue
+            s = 1.0 if not bond.points_into(el) else -1.0
+            b.bodies[lab.body].wrench += s * lab.A.T @ e
+    for k, body in enumerate(b.bodies[1:], start=1):
+        if body.p is None:
+            _fail(f"the origin of the body moved by '{body.joint.element.name}' is not fixed by any "
+                  "point velocity of its parent", body.joint.element)
+    _check_modulated(model, b)
+    _name(model, b)
+    gravity = _gravity(b)
+    return UrdfTree(model.name, b.bodies, gravity, skipped)
+
+
+def _check_modulated(model: Model, b: _Builder) -> None:
+    """Each modulated TF must turn by Rot(axis, q) with q its own joint's angle."""
+    rng = np.random.default_rng(12345)
+    integ, rate = {}, {}
+    for body in b.bodies[1:]:
+        it, v = _integrator_of(model, b, body.joint)
+        body.joint.integrator = it.name if it is not None else None
+        if it is not None:
+            integ[it.symbol] = body.joint
+            rate[it.symbol] = v
+    qs = {j: float(rng.uniform(-2, 2)) for j in range(len(b.joints))}
+    qval = {s: rate[s] * qs[jt.leader] for s, jt in integ.items()}
+    b.num.at(qval)
+    for el in b.modulated:
+        deps = b.num.depends(el)
+        if len(deps) != 1 or next(iter(deps)) not in integ:
+            _fail(f"the modulus of '{el.name}' depends on {', '.join(sorted(map(str, deps)))}: "
+                  "export-urdf reads a rotation modulated by its own joint angle only", el)
+        s = next(iter(deps))
+        jt = integ[s]
+        child = next(k for k, bd in enumerate(b.bodies) if bd.joint is jt)
+        M0 = b.tf_vals[el.name]
+        Mq = b.num.matrix(el)
+        out = b.labels.get(el.ports[1].bond.index)
+        if out is None or M0.shape != (3, 3):
+            _fail(f"'{el.name}': a modulated two-port export-urdf cannot read", el)
+        # the frame of the TF's output, in the child's frame: Q^T (A = Q [..])
+        blk = out.A[:, :3] if np.abs(out.A[:, 3:]).max() < TOL else out.A[:, 3:]
+        if out.body == child:
+            Q = blk
+        elif out.body == b.bodies[child].parent:
+            Q = blk @ b.bodies[child].R
+        else:
+            _fail(f"'{el.name}': a joint rotation away from its joint", el)
+        u = Q @ jt.axis
+        want = _rot(u, jt.multiplier * qs[jt.leader]).T
+        if not _is_rotation(M0) or np.abs(Mq @ M0.T - want).max() > 1e-8:
+            _fail(f"'{el.name}' is not a rotation by its joint angle about the joint axis: the "
+                  "joint cannot be written as a URDF revolute joint", el)
+    b.num.at({})
+
+
+def _safe(name: str) -> str:
+    out = name.replace("].", "_").replace("[", "_").replace("]", "").replace(".", "_")
+    return out or "link"
+
+
+def _name(model: Model, b: _Builder) -> None:
+    outputs = {}
+    for o in model.outputs.values():
+        if o.expr.shape == (1, 1) and isinstance(o.expr[0, 0], sp.Symbol):
+            outputs.setdefault(o.expr[0, 0].name, []).append(o.name)
+    used = set()
+
+    def unique(n):
+        base, k = n, 2
+        while n in used:
+            n = f"{base}_{k}"
+            k += 1
+        used.add(n)
+        return n
+
+    b.bodies[0].name = unique(_safe(b.bodies[0].name))
+    for body in b.bodies[1:]:
+        jt = body.joint
+        cands = outputs.get(jt.integrator or "", [])
+        top = [c for c in cands if "." not in c]
+        jname = (top or cands or [None])[0]
+        prefix = jt.element.name.rpartition(".")[0]
+        jt.name = unique(_safe(jname or prefix or jt.element.name))
+        rot = [m for m in body.members if b.m.elements[m].dim == 3]
+        link = rot[0].rpartition(".")[0] if rot else ""
+        body.name = unique(_safe(link) if link else jt.name + "_link")
+
+
+def _gravity(b: _Builder):
+    """Gravity in the base frame, when every body's forces are m g (else None)."""
+    gs = []
+    Rw = {0: np.eye(3)}
+    for k, body in enumerate(b.bodies):
+        if k:
+            Rw[k] = Rw[body.parent] @ body.R
+        inert = _inertial(body)
+        if inert is None:
+            if np.abs(body.wrench).max() > 0:
+                return None
+            continue
+        m, c, _ = inert
+        g_body = body.wrench[3:] / m
+        if np.abs(body.wrench[:3] - m * np.cross(c, g_body)).max() > 1e-9 * max(1.0, m * np.abs(g_body).max()):
+            return None
+        gs.append(Rw[k] @ g_body)
+    if not gs:
+        return None
+    g = gs[0]
+    for x in gs[1:]:
+        if np.abs(x - g).max() > 1e-9 * max(1.0, np.abs(g).max()):
+            return None
+    return g
+
+
+# ------------------------------------------------------------------ writing
+def _rpy(R) -> tuple[float, float, float]:
+    """Roll, pitch, yaw with R = Rz(yaw) Ry(pitch) Rx(roll) (the URDF convention)."""
+    pitch = math.atan2(-R[2, 0], math.hypot(R[0, 0], R[1, 0]))
+    if math.hypot(R[0, 0], R[1, 0]) < 1e-12:
+        roll = 0.0
+        yaw = math.atan2(-R[0, 1], R[1, 1])
+    else:
+        roll = math.atan2(R[2, 1], R[2, 2])
+        yaw = math.atan2(R[1, 0], R[0, 0])
+    return roll, pitch, yaw
+
+
+def _f(x: float) -> str:
+    x = float(x)
+    if abs(x) < 1e-300:
+        x = 0.0
+    return repr(x)
+
+
+def _v(xs) -> str:
+    xs = [float(x) for x in xs]
+    big = max([abs(x) for x in xs] + [0.0])
+    return " ".join(_f(0.0 if abs(x) < 1e-15 * big else x) for x in xs)
+
+
+def _inertial(body: UrdfBody):
+    """Mass, COM and inertia about the COM from the 6x6 spatial inertia about the origin."""
+    S = (body.inertia + body.inertia.T) / 2
+    m = np.trace(S[3:, 3:]) / 3
+    if np.abs(S).max() == 0:
+        return None
+    if m <= 0 or np.abs(S[3:, 3:] - m * np.eye(3)).max() > 1e-9 * m:
+        _fail(f"the masses of body '{body.name}' do not make one rigid body (translational "
+              "inertia is not m*I)")
+    # ww = Jc + m skew(c)^T skew(c); wv = m skew(c)^T
+    c = _unskew(S[:3, 3:] / m)
+    J = S[:3, :3] - m * _skew(c).T @ _skew(c)
+    J = (J + J.T) / 2
+    J[np.abs(J) < 1e-15 * np.abs(J).max()] = 0.0
+    return m, c, J
+
+
+def render_urdf(tree: UrdfTree, source: str = "") -> str:
+    bodies = tree.bodies
+    lines = ['<?xml version="1.0"?>',
+             f"<!-- written by bondgraph export-urdf{(' from ' + source) if source else ''} -->",
+             "<!-- joints are 'continuous': revolute joints without limits (the model has none) -->"]
+    g = tree.gravity
+    root_rot = None
+    if g is None:
+        lines.append("<!-- gravity: the model's forces are not one uniform field; not checked -->")
+    elif np.linalg.norm(g) == 0:
+        lines.append("<!-- gravity: none in the model -->")
+    else:
+        gn = np.linalg.norm(g)
+        lines.append(f"<!-- gravity: {_f(gn)} m/s^2 along -z of the world frame "
+                     f"(in the base frame: {_v(g)}) -->")
+        u = -g / gn
+        if np.abs(u - np.array([0.0, 0.0, 1.0])).max() > 1e-12:
+            # the turn taking u (up, base frame) to z (world)
+            z = np.array([0.0, 0.0, 1.0])
+            ax = np.cross(u, z)
+            s, co = np.linalg.norm(ax), float(u @ z)
+            root_rot = (_rot(ax / s, math.atan2(s, co)) if s > 1e-12 else
+                        _rot(np.array([1.0, 0.0, 0.0]), math.pi))
+    for note in tree.skipped:
+        lines.append(f"<!-- not exported: {note} -->")
+    lines.append(f"<robot name={quoteattr(_safe(tree.name))}>")
+    if root_rot is not None:
+        lines.append('  <link name="world"/>')
+        lines.append(f'  <joint name="world_to_{bodies[0].name}" type="fixed">')
+        lines.append('    <parent link="world"/>')
+        lines.append(f"    <child link={quoteattr(bodies[0].name)}/>")
+        lines.append(f'    <origin xyz="0 0 0" rpy="{_v(_rpy(root_rot))}"/>')
+        lines.append("  </joint>")
+    for body in bodies:
+        inert = _inertial(body)
+        if inert is None:
+            lines.append(f"  <link name={quoteattr(body.name)}/>")
+            continue
+        m, c, J = inert
+        lines.append(f"  <link name={quoteattr(body.name)}>")
+        lines.append("    <inertial>")
+        lines.append(f'      <origin xyz="{_v(c)}" rpy="0 0 0"/>')
+        lines.append(f'      <mass value="{_f(m)}"/>')
+        lines.append(f'      <inertia ixx="{_f(J[0, 0])}" ixy="{_f(J[0, 1])}" ixz="{_f(J[0, 2])}" '
+                     f'iyy="{_f(J[1, 1])}" iyz="{_f(J[1, 2])}" izz="{_f(J[2, 2])}"/>')
+        lines.append("    </inertial>")
+        lines.append("  </link>")
+    leaders = {body.joint.leader: body.joint for body in bodies[1:] if body.joint.leads}
+    for body in bodies[1:]:
+        jt = body.joint
+        lines.append(f'  <joint name={quoteattr(jt.name)} type="continuous">')
+        lines.append(f"    <parent link={quoteattr(bodies[body.parent].name)}/>")
+        lines.append(f"    <child link={quoteattr(body.name)}/>")
+        lines.append(f'    <origin xyz="{_v(body.p)}" rpy="{_v(_rpy(body.R))}"/>')
+        lines.append(f'    <axis xyz="{_v(jt.axis)}"/>')
+        lead = leaders.get(jt.leader)
+        if lead is not jt:
+            if lead is None:
+                _fail(f"joint '{jt.name}' follows a joint rate that no exported joint carries",
+                      jt.element)
+            lines.append(f"    <mimic joint={quoteattr(lead.name)} multiplier=\"{_f(jt.multiplier)}\" "
+                         'offset="0"/>')
+        lines.append("  </joint>")
+    lines.append("</robot>")
+    return "\n".join(lines) + "\n"
+
+
+def export_urdf(model: Model, source: str = "") -> str:
+    """The URDF text of ``model``'s kinematic and inertial tree."""
+    return render_urdf(urdf_tree(model), source)
+
+
+def write_urdf(model: Model, path, *, inputs=(), source: str = "") -> None:
+    """Write the URDF atomically (:mod:`bondgraph.fileio`), never over an input."""
+    from ..fileio import write_text
+
+    write_text(path, export_urdf(model, source), inputs=inputs, option="-o")
