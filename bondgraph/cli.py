@@ -774,6 +774,19 @@ def cmd_export_fmu(args, progress: Progress) -> int:
     return EXIT_OK
 
 
+def cmd_export_urdf(args, progress: Progress) -> int:
+    out = _output_path(args.output, args.file, "-o", (".urdf", ".xml"))
+    model = _load(args.file, progress, top=args.top)
+    inputs = _model_files(model, args.file)
+    _check_outputs([("-o", out)], inputs)
+    with progress.step("recovering the kinematic tree"):
+        from .export.urdf import write_urdf
+
+        write_urdf(model, out, inputs=inputs, source=Path(args.file).name)
+    progress.note(f"wrote {out}")
+    return EXIT_OK
+
+
 def cmd_crosscheck(args, progress: Progress) -> int:
     from .resources import robots_dir
 
@@ -932,6 +945,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--atol", type=_number_option("--atol", low=0.0), metavar="A",
                    help="default absolute tolerance of the CS solver, A > 0")
     p.set_defaults(func=cmd_export_fmu)
+
+    p = add("export-urdf", "write the kinematic and inertial tree of a mechanical model as URDF",
+            "Recover the tree of rigid bodies and revolute joints of FILE (RevoluteJoint/RigidLink "
+            "trees: MDHChain, MDHTree, Finger, Hand, mounts) on its fixed base and write it as URDF: "
+            "links with mass, COM and inertia about the COM, continuous joints with origin and axis, "
+            "mimic joints for coupled ones. See docs/cli.md.")
+    p.add_argument("-o", "--output", required=True, metavar="OUT.urdf", help="the .urdf file to write")
+    p.set_defaults(func=cmd_export_urdf)
 
     p = sub.add_parser(
         "crosscheck", help="compare a chain model (default: the finger) with the Lagrange reference",

@@ -1,0 +1,339 @@
+"""bondgraph export-urdf: the URDF against the Lagrange reference, and the CLI.
+
+The URDF is read back with the standard library's XML parser and its mass
+matrix M(q) and gravity torques G(q) are computed here, by a small
+independent implementation (world-frame Jacobians over the URDF joint tree,
+mimic joints folded in), then compared with
+:class:`bondgraph.reference.lagrange.LagrangeModel` for the same robot at
+random states: |M_urdf - M_ref| <= 1e-9 max|M_ref| and the same for G.
+"""
+from __future__ import annotations
+
+import json
+import math
+import xml.etree.ElementTree as ET
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from bondgraph.cli import main
+from bondgraph.errors import ExportError
+from bondgraph.export.urdf import export_urdf
+from bondgraph.lang import load_model
+from bondgraph.reference import FINGER_JSON, LagrangeModel, random_chain
+
+ROOT = Path(__file__).resolve().parents[1]
+ROBOTS = ROOT / "robots"
+BG = Path(__file__).resolve().parent / "bg"
+DATA = ROOT / "library" / "data"
+TOL = 1e-9
+
+
+# ------------------------------------------------- an independent URDF reader
+def _rpy(r, p, y):
+    cr, sr, cp, s_p, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, s_p], [0, 1, 0], [-s_p, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def _axis_angle(u, q):
+    u = np.asarray(u, float) / np.linalg.norm(u)
+    k = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
+    return np.eye(3) + math.sin(q) * k + (1 - math.cos(q)) * k @ k
+
+
+def _origin(node):
+    o = node.find("origin") if node is not None else None
+    xyz = [float(x) for x in (o.get("xyz", "0 0 0") if o is not None else "0 0 0").split()]
+    rpy = [float(x) for x in (o.get("rpy", "0 0 0") if o is not None else "0 0 0").split()]
+    return np.array(xyz), _rpy(*rpy)
+
+
+class UrdfRobot:
+    """Rigid-body tree read from URDF text: M(q) and G(q) by Jacobians."""
+
+    def __init__(self, text: str):
+        root = ET.fromstring(text)
+        assert root.tag == "robot"
+        self.links = {}
+        for link in root.findall("link"):
+            inert = link.find("inertial")
+            if inert is None:
+                self.links[link.get("name")] = None
+                continue
+            c, rc = _origin(inert)
+            m = float(inert.find("mass").get("value"))
+            a = {k: float(v) for k, v in inert.find("inertia").attrib.items()}
+            inertia = np.array([[a["ixx"], a["ixy"], a["ixz"]],
+                                [a["ixy"], a["iyy"], a["iyz"]],
+                                [a["ixz"], a["iyz"], a["izz"]]])
+            self.links[link.get("name")] = (m, c, rc @ inertia @ rc.T)
+        self.joints = []
+        children = set()
+        for j in root.findall("joint"):
+            p, r = _origin(j)
+            ax = j.find("axis")
+            mimic = j.find("mimic")
+            self.joints.append({
+                "name": j.get("name"), "type": j.get("type"),
+                "parent": j.find("parent").get("link"), "child": j.find("child").get("link"),
+                "p": p, "R": r,
+                "axis": np.array([float(x) for x in ax.get("xyz").split()]) if ax is not None else None,
+                "mimic": None if mimic is None else (mimic.get("joint"), float(mimic.get("multiplier", 1)),
+                                                     float(mimic.get("offset", 0))),
+            })
+            children.add(j.find("child").get("link"))
+        roots = [n for n in self.links if n not in children]
+        assert len(roots) == 1, roots
+        self.root = roots[0]
+        self.moving = [j["name"] for j in self.joints if j["type"] in ("revolute", "continuous")]
+        self.coords = [j["name"] for j in self.joints
+                       if j["type"] in ("revolute", "continuous") and j["mimic"] is None]
+
+    def _poses(self, q: dict):
+        """World pose of every link and, per moving joint: (world axis, world origin, rate map)."""
+        pose = {self.root: (np.eye(3), np.zeros(3))}
+        axes = {}
+        pending = list(self.joints)
+        while pending:
+            for j in list(pending):
+                if j["parent"] not in pose:
+                    continue
+                Rp, pp = pose[j["parent"]]
+                R = Rp @ j["R"]
+                o = pp + Rp @ j["p"]
+                if j["type"] in ("revolute", "continuous"):
+                    if j["mimic"] is None:
+                        angle, dep = q[j["name"]], {j["name"]: 1.0}
+                    else:
+                        lead, mult, off = j["mimic"]
+                        angle, dep = mult * q[lead] + off, {lead: mult}
+                    axes[j["name"]] = (R @ j["axis"] / np.linalg.norm(j["axis"]), o, dep)
+                    R = R @ _axis_angle(j["axis"], angle)
+                else:
+                    assert j["type"] == "fixed", j["type"]
+                pose[j["child"]] = (R, o)
+                pending.remove(j)
+        return pose, axes
+
+    def _ancestors(self, link):
+        up = {j["child"]: j for j in self.joints}
+        out = []
+        while link in up:
+            out.append(up[link]["name"])
+            link = up[link]["parent"]
+        return out
+
+    def mass_and_gravity(self, q: dict, g=(0.0, 0.0, -9.81)):
+        pose, axes = self._poses(q)
+        n = len(self.coords)
+        col = {name: k for k, name in enumerate(self.coords)}
+        M = np.zeros((n, n))
+        G = np.zeros(n)
+        for link, inert in self.links.items():
+            if inert is None:
+                continue
+            m, c, inertia = inert
+            R, o = pose[link]
+            pc = o + R @ c
+            Jv = np.zeros((3, n))
+            Jw = np.zeros((3, n))
+            for name in self._ancestors(link):
+                if name not in axes:
+                    continue
+                z, oj, dep = axes[name]
+                for lead, mult in dep.items():
+                    Jw[:, col[lead]] += mult * z
+                    Jv[:, col[lead]] += mult * np.cross(z, pc - oj)
+            Iw = R @ inertia @ R.T
+            M += m * Jv.T @ Jv + Jw.T @ Iw @ Jw
+            G -= m * Jv.T @ np.asarray(g)
+        return M, G
+
+
+def _compare(robot: UrdfRobot, names, ref_M, ref_G, n_points=20, seed=0, q_map=None):
+    """Random states: the URDF's M, G (its coordinates ``names``) against the reference."""
+    rng = np.random.default_rng(seed)
+    assert sorted(robot.coords) == sorted(names)
+    worst = 0.0
+    for _ in range(n_points):
+        q = rng.uniform(-math.pi, math.pi, len(names))
+        M, G = robot.mass_and_gravity(dict(zip(names, q)))
+        order = [robot.coords.index(x) for x in names]
+        M, G = M[np.ix_(order, order)], G[order]
+        Mr, Gr = ref_M(q), ref_G(q)
+        eM = np.abs(M - Mr).max() / np.abs(Mr).max()
+        eG = np.abs(G - Gr).max() / np.abs(Gr).max()
+        worst = max(worst, eM, eG)
+        assert eM < TOL and eG < TOL, (eM, eG)
+    return worst
+
+
+# ------------------------------------------------------------------- robots
+def test_finger_urdf_matches_the_lagrange_reference():
+    text = export_urdf(load_model(ROBOTS / "finger.bg"))
+    robot = UrdfRobot(text)
+    ref = LagrangeModel.from_json(FINGER_JSON)
+    names = ["q1", "q2", "q3", "q4"]
+    assert robot.root == "palm" and len(robot.moving) == 4
+    _compare(robot, names, ref.mass_matrix, ref.gravity, seed=1)
+
+
+def _finger_reference(k: int) -> LagrangeModel:
+    hand = json.loads((DATA / "hand.json").read_text())
+    finger = json.loads(Path(FINGER_JSON).read_text())
+    T = np.eye(4)
+    T[:3, :3] = hand["fingers"][k]["R"]
+    T[:3, 3] = hand["fingers"][k]["p"]
+    finger["base_transform"] = T.tolist()
+    return LagrangeModel.from_dict(finger)
+
+
+def test_hand_urdf_matches_five_finger_references_with_the_coupling():
+    text = export_urdf(load_model(ROBOTS / "hand.bg"))
+    robot = UrdfRobot(text)
+    assert len(robot.moving) == 20 and len(robot.coords) == 16
+    # the little finger mimics the ring finger, joint by joint, ratio 1
+    mimic = {j["name"]: j["mimic"] for j in robot.joints if j["mimic"] is not None}
+    assert mimic == {f"q_l{i}": (f"q_r{i}", 1.0, 0.0) for i in range(1, 5)}
+    refs = [_finger_reference(k) for k in range(5)]
+    names = [f"q_{f}{i}" for f in "timr" for i in range(1, 5)]
+    E = np.zeros((20, 16))          # 20 finger joints from the 16 coordinates
+    E[:16, :16] = np.eye(16)
+    E[16:, 12:16] = np.eye(4)
+
+    def parts(q):
+        q20 = E @ q
+        M = np.zeros((20, 20))
+        G = np.zeros(20)
+        for k, ref in enumerate(refs):
+            s = slice(4 * k, 4 * k + 4)
+            M[s, s] = ref.mass_matrix(q20[s])
+            G[s] = ref.gravity(q20[s])
+        return E.T @ M @ E, E.T @ G
+
+    _compare(robot, names, lambda q: parts(q)[0], lambda q: parts(q)[1], n_points=10, seed=2)
+
+
+@pytest.mark.parametrize("seed", [3, 11])
+def test_random_mdh_tree_urdf_matches_the_reference(seed):
+    table = random_chain(6, seed, tree=True)
+    parents = [j["parent"] for j in table["joints"]]
+    assert len(set(parents)) < len(parents)          # really a tree
+    text = export_urdf(load_model(BG / "urdf_tree.bg", data={"A": table}))
+    robot = UrdfRobot(text)
+    ref = LagrangeModel.from_dict(table)
+    names = [f"tr_q_{i}" for i in range(1, 7)]
+    # the URDF tree has the table's parents
+    up = {j["child"]: j["parent"] for j in robot.joints}
+    link_of = {j["name"]: j["child"] for j in robot.joints}
+    for i, p in enumerate(parents):
+        assert up[link_of[names[i]]] == (robot.root if p < 0 else link_of[names[p]])
+    _compare(robot, names, ref.mass_matrix, ref.gravity, seed=seed)
+
+
+def test_upper_body_urdf_matches_the_reference():
+    data = json.loads((DATA / "robot.json").read_text())["upper_body"]
+    text = export_urdf(load_model(BG / "urdf_upper_body.bg"))
+    robot = UrdfRobot(text)
+    ref = LagrangeModel.from_dict(data)
+    names = [f"body_q_{i}" for i in range(1, 17)]
+    _compare(robot, names, ref.mass_matrix, ref.gravity, n_points=10, seed=4)
+
+
+def test_gravity_along_another_axis_gets_a_world_joint(tmp_path):
+    # g0 along +x of the base: the URDF's world frame is turned so that g is -z
+    (tmp_path / "m.bg").write_text((BG / "urdf_tree.bg").read_text()
+                                   .replace("MDHTree tr(F = A)", "MDHTree tr(F = A, g0 = [9.81, 0, 0])"))
+    table = random_chain(3, 5, tree=True)
+    text = export_urdf(load_model(tmp_path / "m.bg", data={"A": table}))
+    robot = UrdfRobot(text)
+    assert robot.root == "world"
+    ref = LagrangeModel.from_dict(dict(table, gravity=[9.81, 0.0, 0.0]))
+    _compare(robot, [f"tr_q_{i}" for i in range(1, 4)], ref.mass_matrix, ref.gravity, seed=5)
+
+
+# ---------------------------------------------------------------------- CLI
+def test_cli_writes_a_urdf(tmp_path, capsys):
+    out = tmp_path / "finger.urdf"
+    assert main(["-q", "export-urdf", str(ROBOTS / "finger.bg"), "-o", str(out)]) == 0
+    root = ET.parse(out).getroot()
+    assert [j.get("name") for j in root.findall("joint")] == ["q1", "q2", "q3", "q4"]
+    assert all(j.get("type") == "continuous" for j in root.findall("joint"))
+
+
+def test_cli_non_mechanical_model_is_a_located_error(tmp_path, capsys):
+    out = tmp_path / "motor.urdf"
+    assert main(["-q", "export-urdf", str(ROBOTS / "dc_motor.bg"), "-o", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert f"{ROBOTS / 'dc_motor.bg'}:6:7: error: model 'DCMotorDrive' has no mechanical tree" in err
+    assert "Traceback" not in err and not out.exists()
+
+
+def test_cli_refuses_to_overwrite_the_model(tmp_path, capsys):
+    model = tmp_path / "finger.bg"
+    text = (ROBOTS / "finger.bg").read_text().replace('"../library/', '"' + str(ROOT / "library") + "/")
+    model.write_text(text)
+    link = tmp_path / "finger.urdf"
+    link.symlink_to(model)
+    for target in (model, link):
+        assert main(["-q", "export-urdf", str(model), "-o", str(target)]) == 2
+        err = capsys.readouterr().err
+        assert "refusing to overwrite the model file" in err or "input" in err, err
+    assert model.read_text() == text
+
+
+def test_cli_usage_errors(tmp_path, capsys):
+    assert main(["-q", "export-urdf", str(ROBOTS / "finger.bg")]) == 2          # no -o
+    assert main(["-q", "export-urdf", str(ROBOTS / "finger.bg"), "-o", str(tmp_path / "x.txt")]) == 2
+    assert main(["-q", "export-urdf", str(tmp_path / "missing.bg"), "-o", str(tmp_path / "x.urdf")]) != 0
+    assert "Traceback" not in capsys.readouterr().err
+
+
+def test_a_body_welded_to_the_base_is_no_tree():
+    from bondgraph.lang import load_model_text
+
+    text = """
+import mdh_chain
+import rigid_link
+model Welded {
+    FixedBase base
+    RigidLink body
+    FreeEnd a
+    base.w -> body.w
+    base.v -> body.origin
+    body.next -> a.v
+}
+"""
+    with pytest.raises(ExportError) as info:
+        export_urdf(load_model_text(text, "welded.bg"))
+    assert "no mechanical tree" in info.value.message
+    assert info.value.span is not None and info.value.span.line == 4
+
+
+def test_a_body_off_the_tree_is_a_located_error():
+    from bondgraph.lang import load_model_text
+
+    text = """
+import mdh_chain
+import rigid_link
+import finger
+model Loose {
+    FixedBase palm
+    Finger f
+    palm.w -> f.base_w
+    palm.v -> f.base_v
+    RigidLink body
+    FreeEnd a
+    FreeEnd b
+    body.w -> a.w
+    body.origin -> b.v
+}
+"""
+    with pytest.raises(ExportError) as info:
+        export_urdf(load_model_text(text, "loose.bg"))
+    assert "'body.inertia' is a 3-D inertia not connected to the tree" in info.value.message
+    assert info.value.span is not None and info.value.span.file.endswith("rigid_link.bg")
