@@ -93,6 +93,7 @@ class UrdfJoint:
     element: Element               # the axis TF
     leads: bool = True             # its own rate (not a mimic)
     integrator: str | None = None
+    kind: str = "continuous"       # continuous | planar | wheel
 
 
 @dataclass
@@ -105,6 +106,9 @@ class UrdfBody:
     inertia: np.ndarray = field(default_factory=lambda: np.zeros((6, 6)))
     wrench: np.ndarray = field(default_factory=lambda: np.zeros(6))
     members: list = field(default_factory=list)
+    # a mobile root: its twist per leader rate, w (3) and v (3, None until found)
+    mobile: dict | None = None
+    rolling: float = 0.0           # a wheel's radius
 
 
 @dataclass
@@ -115,6 +119,14 @@ class UrdfTree:
     bodies: list
     gravity: np.ndarray | None
     skipped: list
+
+
+def _domain(b: Bond) -> str | None:
+    for port in (b.tail, b.head):
+        d = port.domain or port.element.domain
+        if d is not None:
+            return d
+    return None
 
 
 def _fail(message: str, where=None):
@@ -153,6 +165,15 @@ class _Numbers:
             free = sorted(str(s) for s in v.free_symbols)[:3]
             _fail(f"the {what} of {el.kind} '{el.name}' is not constant in the mechanical tree "
                   f"(depends on {', '.join(free)})", el)
+
+    def force(self, el: Element) -> np.ndarray:
+        """A source's value with the inputs and t at zero (gravity is what is read)."""
+        v = el.value.xreplace(self.sub)
+        v = v.xreplace({s: 0 for s in v.free_symbols if s.name in self.model.inputs or s == self.model.t})
+        try:
+            return np.array(v.evalf(), dtype=float).reshape(-1)
+        except (TypeError, ValueError):
+            return np.zeros(el.dim)
 
     def depends(self, el: Element) -> set:
         """The integrators the element's value depends on (through signals)."""
@@ -201,6 +222,7 @@ class _Builder:
         self.joints: list[UrdfJoint] = []      # leaders and followers, in order of discovery
         self.work: list[Element] = []
         self.modulated: list = []              # (TF, output bond)
+        self.fixed = True
         self.tf_vals: dict[str, np.ndarray] = {}
 
     # -------------------------------------------------------------- labels
@@ -212,7 +234,7 @@ class _Builder:
         return self.tf_vals[el.name]
 
     def assign(self, b: Bond, lab: _Label, where: Element) -> None:
-        lab = self.birth(lab, where)
+        lab = self.birth(lab, where, _domain(b))
         old = self.labels.get(b.index)
         if old is not None:
             if not self.agree(old, lab):
@@ -245,6 +267,9 @@ class _Builder:
             return labs
         deep = max(bodies, key=lambda k: len(self.path(k)))
         chain = self.path(deep)
+        mob = next((k for k in chain if self.bodies[k].mobile), None)
+        if mob is not None:
+            labs = [self.root_velocity(lab, mob) for lab in labs]
         out = []
         for lab in labs:
             if lab.body is None or lab.body == deep:
@@ -256,6 +281,21 @@ class _Builder:
                 lab = self.down(lab, k)
             out.append(lab)
         return out
+
+    def root_velocity(self, lab: _Label, k: int) -> _Label:
+        """A point velocity made of the mobile root's rates only: the root origin's."""
+        root = self.bodies[k].mobile
+        if lab.body is not None or not lab.c or lab.A.shape[0] != 3 or not set(lab.c) <= set(root):
+            return lab
+        if any(v is None for _, v in root.values()):
+            if any(v is not None for _, v in root.values()):
+                raise ExportError("the mobile base's velocity is only partly known")
+            for j in root:
+                root[j][1] = lab.c.get(j, np.zeros(3)).copy()
+        ok = all(np.abs(lab.c.get(j, np.zeros(3)) - v).max() < TOL for j, (_, v) in root.items())
+        if not ok:
+            return lab
+        return _Label(k, np.hstack([np.zeros((3, 3)), np.eye(3)]), {})
 
     def down(self, lab: _Label, k: int) -> _Label:
         """A label on body k's parent, re-expressed on body k."""
@@ -286,8 +326,17 @@ class _Builder:
         c = {j: v for j, v in c.items() if np.abs(v).max() > TOL}
         return _Label(k, A, c, lab.src - {jt.element.name})
 
-    def birth(self, lab: _Label, where: Element) -> _Label:
+    def birth(self, lab: _Label, where: Element, domain: str | None = None) -> _Label:
         """An angular velocity [R^T 0] xi_k + axis qd: a new body."""
+        if (lab.body is None and domain == "rot3" and len(lab.c) >= 2 and not self.fixed
+                and not any(bd.mobile for bd in self.bodies)):
+            # no fixed base, and several rates make one angular velocity: a mobile root
+            # (DiffDrivePlatform: the wheels' rates through its constraint TFs)
+            root = UrdfBody("", 0, np.eye(3), np.zeros(3),
+                            UrdfJoint("", np.array([0.0, 0.0, 1.0]), -1, 1.0, where, kind="planar"))
+            root.mobile = {j: [v.copy(), None] for j, v in lab.c.items()}
+            self.bodies.append(root)
+            return _Label(len(self.bodies) - 1, np.hstack([np.eye(3), np.zeros((3, 3))]), {})
         if lab.body is None or not lab.c or lab.A.shape[0] != 3:
             return lab
         if np.abs(lab.A[:, 3:]).max() > TOL or not _is_rotation(lab.A[:, :3]):
@@ -390,7 +439,9 @@ class _Builder:
             _fail(f"several fixed bases ({', '.join(e.name for e in rot + lin)}); export-urdf "
                   "needs one (bond every tree to the same FixedBase)", (rot + lin)[1])
         name = (rot or lin)[0].name.rpartition(".")[0] if rot or lin else ""
-        self.bodies.append(UrdfBody(name or "base", None, np.eye(3), np.zeros(3), None))
+        self.fixed = bool(rot or lin)
+        self.bodies.append(UrdfBody(name or ("base" if self.fixed else "world"), None, np.eye(3),
+                                    np.zeros(3), None))
         for e, A in ((rot, np.hstack([np.eye(3), np.zeros((3, 3))])),
                      (lin, np.hstack([np.zeros((3, 3)), np.eye(3)]))):
             for x in e:   # the base's (zero) twist, whatever the bond's direction
@@ -433,6 +484,8 @@ def urdf_tree(model: Model) -> UrdfTree:
               "FixedBase); export-urdf exports RevoluteJoint/RigidLink trees (MDHChain, MDHTree, "
               "Finger, Hand)", model)
     skipped = []
+    mob = next((k for k, bd in enumerate(b.bodies) if bd.mobile), None)
+    wheel_parts = []
     # inertias and forces
     for el in model.elements.values():
         if el.kind not in ("I", "Se") or not el.bonds:
@@ -445,6 +498,10 @@ def urdf_tree(model: Model) -> UrdfTree:
                       "(a free or mobile body); export-urdf cannot place it", el)
             continue
         if lab.c:
+            if (lab.body is None and mob is not None and el.kind == "I" and el.dim == 1
+                    and len(lab.c) == 1 and set(lab.c) <= set(b.bodies[mob].mobile)):
+                wheel_parts.append((el, lab))
+                continue
             if lab.body is None:
                 if el.kind == "I" and el.dim == 3:
                     _fail(f"'{el.name}' moves with joint rates but belongs to no body on the fixed "
@@ -460,11 +517,13 @@ def urdf_tree(model: Model) -> UrdfTree:
             b.bodies[lab.body].inertia += lab.A.T @ M @ lab.A
             b.bodies[lab.body].members.append(el.name)
         else:
-            e = b.num.matrix(el, "value").reshape(-1)
+            e = b.num.force(el)
             if np.abs(e).max() == 0:
                 continue
             s = 1.0 if not bond.points_into(el) else -1.0
             b.bodies[lab.body].wrench += s * lab.A.T @ e
+    if mob is not None:
+        _wheels(model, b, mob, wheel_parts)
     for k, body in enumerate(b.bodies[1:], start=1):
         if body.p is None:
             _fail(f"the origin of the body moved by '{body.joint.element.name}' is not fixed by any "
@@ -475,11 +534,81 @@ def urdf_tree(model: Model) -> UrdfTree:
     return UrdfTree(model.name, b.bodies, gravity, skipped)
 
 
+def _wheels(model: Model, b: _Builder, mob: int, parts: list) -> None:
+    """The wheels of a mobile root: one per rate of its twist (the axle velocities).
+
+    Wheel k's hub is the point of the root plane z = 0 that the other rates
+    leave at rest; its forward direction d_k is the hub's velocity per unit
+    rate k.  The wheel angle is the integrator of a rotational flow rho v_k:
+    radius 1/|rho|, axis sign(rho) z x d_k (rolling: v_hub = r theta' (a x z)).
+    Rotational inertias on rho_e v_k are its spin inertia, translational ones
+    its mass at the hub.
+    """
+    root = b.bodies[mob]
+    if any(v is None for _, v in root.mobile.values()):
+        _fail("the velocity of the mobile base's origin is not found (no trans3 velocity made of "
+              "its wheel rates)", root.joint.element)
+    leaders = list(root.mobile)
+    W = {j: root.mobile[j][0] for j in leaders}
+    V = {j: root.mobile[j][1] for j in leaders}
+    planar = all(np.abs(W[j][:2]).max() < TOL and abs(V[j][2]) < TOL for j in leaders)
+    root.joint.kind = "planar" if planar else "floating"
+    if not planar or len(leaders) < 2:
+        _fail("the mobile base does not move in the plane z = 0 of its frame with two or more "
+              "wheel rates: export-urdf writes a planar root with wheels only", root.joint.element)
+    flows = {it.expr: it for it in model.integrators.values() if isinstance(it.expr, sp.Symbol)}
+    for k in leaders:
+        rows = np.vstack([_skew(W[j])[:, :2] for j in leaders if j != k])
+        rhs = np.concatenate([-V[j] for j in leaders if j != k])
+        r2 = np.linalg.lstsq(rows, rhs, rcond=None)[0]
+        hub = np.array([r2[0], r2[1], 0.0])
+        d = V[k] + np.cross(W[k], hub)
+        if np.abs(rows @ r2 - rhs).max() > 1e-9 or abs(np.linalg.norm(d) - 1) > 1e-9 or abs(d[2]) > 1e-9:
+            _fail("the wheel rates of the mobile base are not those of wheels rolling on the plane "
+                  "(no hub point found)", b.m.elements[b.joints[k].name] if False else root.joint.element)
+        angle = None
+        for bond in model.bonds:
+            lab = b.labels.get(bond.index)
+            if (bond.dim == 1 and lab is not None and lab.body is None and set(lab.c) == {k}
+                    and bond.flow[0] in flows and _domain(bond) == "rotational"):
+                angle = (flows[bond.flow[0]], float(lab.c[k][0]))
+                break
+        if angle is None:
+            _fail("a wheel of the mobile base has no wheel angle (an integrated rotational flow)",
+                  b.joints[k])
+        it, rho = angle
+        axis = math.copysign(1.0, rho) * np.cross([0.0, 0.0, 1.0], d)
+        jt = UrdfJoint("", axis, k, 1.0, b.joints[k], True, it.name, "wheel")
+        body = UrdfBody("", mob, np.eye(3), hub, jt)
+        spin = mass = 0.0
+        for el, lab in parts:
+            if set(lab.c) != {k}:
+                continue
+            x = float(lab.c[k][0])
+            val = float(b.num.matrix(el, "inertance")[0, 0])
+            dom = el.domain or el.ports[0].domain or _domain(el.bonds[0])
+            if dom == "rotational":
+                spin += val * (x / rho) ** 2
+            elif dom == "translational":
+                mass += val * x ** 2
+            else:
+                _fail(f"'{el.name}' moves with a wheel rate but is neither rotational nor "
+                      "translational: export-urdf cannot place it", el)
+            body.members.append(el.name)
+        # spatial inertia about the hub (wheel frame = root frame): spin about the axis, mass
+        body.inertia[:3, :3] = spin * np.outer(axis, axis)
+        body.inertia[3:, 3:] = mass * np.eye(3)
+        body.rolling = 1.0 / abs(rho)
+        b.bodies.append(body)
+
+
 def _check_modulated(model: Model, b: _Builder) -> None:
     """Each modulated TF must turn by Rot(axis, q) with q its own joint's angle."""
     rng = np.random.default_rng(12345)
     integ, rate = {}, {}
     for body in b.bodies[1:]:
+        if body.joint.kind != "continuous":
+            continue
         it, v = _integrator_of(model, b, body.joint)
         body.joint.integrator = it.name if it is not None else None
         if it is not None:
@@ -540,12 +669,17 @@ def _name(model: Model, b: _Builder) -> None:
     b.bodies[0].name = unique(_safe(b.bodies[0].name))
     for body in b.bodies[1:]:
         jt = body.joint
+        if jt.kind == "planar":
+            rot = [m for m in body.members if b.m.elements[m].dim == 3]
+            body.name = unique(_safe(rot[0].rpartition(".")[0]) if rot else "base_link")
+            jt.name = unique(body.name + "_planar")
+            continue
         cands = outputs.get(jt.integrator or "", [])
         top = [c for c in cands if "." not in c]
         jname = (top or cands or [None])[0]
         prefix = jt.element.name.rpartition(".")[0]
         jt.name = unique(_safe(jname or prefix or jt.element.name))
-        rot = [m for m in body.members if b.m.elements[m].dim == 3]
+        rot = [m for m in body.members if b.m.elements[m].dim == 3] or body.members
         link = rot[0].rpartition(".")[0] if rot else ""
         body.name = unique(_safe(link) if link else jt.name + "_link")
 
@@ -557,6 +691,8 @@ def _gravity(b: _Builder):
     for k, body in enumerate(b.bodies):
         if k:
             Rw[k] = Rw[body.parent] @ body.R
+        if body.joint is not None and body.joint.kind == "wheel":
+            continue     # a wheel's weight does no work on the plane: the model has none
         inert = _inertial(body)
         if inert is None:
             if np.abs(body.wrench).max() > 0:
@@ -669,7 +805,16 @@ def render_urdf(tree: UrdfTree, source: str = "") -> str:
     leaders = {body.joint.leader: body.joint for body in bodies[1:] if body.joint.leads}
     for body in bodies[1:]:
         jt = body.joint
-        lines.append(f'  <joint name={quoteattr(jt.name)} type="continuous">')
+        kind = "planar" if jt.kind == "planar" else "continuous"
+        if jt.kind == "planar":
+            lines.append("  <!-- the mobile base: a planar joint (x, y, yaw) of the world frame, which is "
+                         "the base frame at q = 0; its wheels roll without slipping, a "
+                         "nonholonomic constraint that URDF cannot state: impose it in the "
+                         "simulator -->")
+        if jt.kind == "wheel":
+            lines.append(f"  <!-- wheel of radius {_f(body.rolling)} m rolling without slipping; "
+                         "the model has its spin inertia and its mass only -->")
+        lines.append(f'  <joint name={quoteattr(jt.name)} type="{kind}">')
         lines.append(f"    <parent link={quoteattr(bodies[body.parent].name)}/>")
         lines.append(f"    <child link={quoteattr(body.name)}/>")
         lines.append(f'    <origin xyz="{_v(body.p)}" rpy="{_v(_rpy(body.R))}"/>')
