@@ -90,11 +90,16 @@ class UrdfRobot:
         assert len(roots) == 1, roots
         self.root = roots[0]
         self.moving = [j["name"] for j in self.joints if j["type"] in ("revolute", "continuous")]
-        self.coords = [j["name"] for j in self.joints
-                       if j["type"] in ("revolute", "continuous") and j["mimic"] is None]
+        self.coords = []
+        for j in self.joints:
+            if j["type"] == "planar":
+                self.coords += [j["name"] + ":x", j["name"] + ":y", j["name"] + ":yaw"]
+            elif j["type"] in ("revolute", "continuous") and j["mimic"] is None:
+                self.coords.append(j["name"])
 
     def _poses(self, q: dict):
-        """World pose of every link and, per moving joint: (world axis, world origin, rate map)."""
+        """World pose of every link and, per moving joint, its Jacobian columns:
+        (kind 'R' or 'P', world axis, world point on the axis, rate map)."""
         pose = {self.root: (np.eye(3), np.zeros(3))}
         axes = {}
         pending = list(self.joints)
@@ -111,8 +116,15 @@ class UrdfRobot:
                     else:
                         lead, mult, off = j["mimic"]
                         angle, dep = mult * q[lead] + off, {lead: mult}
-                    axes[j["name"]] = (R @ j["axis"] / np.linalg.norm(j["axis"]), o, dep)
+                    axes[j["name"]] = [("R", R @ j["axis"] / np.linalg.norm(j["axis"]), o, dep)]
                     R = R @ _axis_angle(j["axis"], angle)
+                elif j["type"] == "planar":   # x, y along the joint frame's x, y; yaw about its z
+                    assert np.allclose(j["axis"], [0, 0, 1])
+                    n = j["name"]
+                    o = o + R @ np.array([q[n + ":x"], q[n + ":y"], 0.0])
+                    axes[n] = [("P", R[:, 0], None, {n + ":x": 1.0}), ("P", R[:, 1], None, {n + ":y": 1.0}),
+                               ("R", R[:, 2], o, {n + ":yaw": 1.0})]
+                    R = R @ _axis_angle([0, 0, 1], q[n + ":yaw"])
                 else:
                     assert j["type"] == "fixed", j["type"]
                 pose[j["child"]] = (R, o)
@@ -144,10 +156,13 @@ class UrdfRobot:
             for name in self._ancestors(link):
                 if name not in axes:
                     continue
-                z, oj, dep = axes[name]
-                for lead, mult in dep.items():
-                    Jw[:, col[lead]] += mult * z
-                    Jv[:, col[lead]] += mult * np.cross(z, pc - oj)
+                for kind, z, oj, dep in axes[name]:
+                    for lead, mult in dep.items():
+                        if kind == "P":
+                            Jv[:, col[lead]] += mult * z
+                        else:
+                            Jw[:, col[lead]] += mult * z
+                            Jv[:, col[lead]] += mult * np.cross(z, pc - oj)
             Iw = R @ inertia @ R.T
             M += m * Jv.T @ Jv + Jw.T @ Iw @ Jw
             G -= m * Jv.T @ np.asarray(g)
@@ -242,6 +257,48 @@ def test_upper_body_urdf_matches_the_reference():
     ref = LagrangeModel.from_dict(data)
     names = [f"body_q_{i}" for i in range(1, 17)]
     _compare(robot, names, ref.mass_matrix, ref.gravity, n_points=10, seed=4)
+
+
+def test_platform_urdf_matches_the_platform_reference():
+    from bondgraph.reference.platform import Platform, PlatformParams
+
+    text = export_urdf(load_model(ROBOTS / "platform.bg"))
+    robot = UrdfRobot(text)
+    planar = [j for j in robot.joints if j["type"] == "planar"]
+    assert robot.root == "world" and len(planar) == 1 and planar[0]["child"] == "base_chassis"
+    data = json.loads((DATA / "robot.json").read_text())["platform"]
+    assert data["com"] == [0.0, 0.0, 0.0]       # the reference's d = 0
+    ref = Platform(PlatformParams(m_c=data["m_c"], I_c=data["I_c"][2][2], m_w=data["m_w"],
+                                  I_w=data["I_w"], r_v=data["r_v"], b_v=data["b_v"], d=0.0))
+    # the wheels: on the axle at -+b_v/2, spinning about y
+    wheels = {j["name"]: j for j in robot.joints if j["name"] in ("theta_r", "theta_l")}
+    assert np.allclose(wheels["theta_r"]["p"], [0, -data["b_v"] / 2, 0], atol=1e-15)
+    assert np.allclose(wheels["theta_l"]["p"], [0, data["b_v"] / 2, 0], atol=1e-15)
+    assert all(np.allclose(j["axis"], [0, 1, 0]) for j in wheels.values())
+    n = planar[0]["name"]
+    names = [n + ":x", n + ":y", n + ":yaw", "theta_r", "theta_l"]
+    # gravity does no work in the plane: G = 0 on both sides, so compare M and G = 0
+    rng = np.random.default_rng(7)
+    for _ in range(10):
+        q = rng.uniform(-3, 3, 5)
+        M, G = robot.mass_and_gravity(dict(zip(names, q)))
+        order = [robot.coords.index(x) for x in names]
+        M, G = M[np.ix_(order, order)], G[order]
+        Mr = ref.mass_matrix(q)
+        assert np.abs(M - Mr).max() <= TOL * np.abs(Mr).max()
+        assert np.abs(G).max() == 0.0
+
+
+def test_mobile_manipulator_urdf_matches_the_mobile_reference():
+    # the 18-DOF robot: platform, waist mount, upper body; against the unreduced
+    # M(q) and G(q) of reference.mobile (q = [x_c, y_c, phi, theta_r, theta_l, joints])
+    mobile = pytest.importorskip("bondgraph.reference.mobile")
+    ref = mobile.MobileManipulator.from_robot(platform=True)
+    robot = UrdfRobot(export_urdf(load_model(BG / "urdf_mobile.bg")))
+    n = next(j["name"] for j in robot.joints if j["type"] == "planar")
+    names = [n + ":x", n + ":y", n + ":yaw", "theta_r", "theta_l"] + [f"body_q_{i}" for i in range(1, 17)]
+    assert ref.coordinate_names[:5] == ["x_c", "y_c", "phi", "theta_r", "theta_l"]
+    _compare(robot, names, ref.mass_matrix, ref.gravity, n_points=10, seed=3)
 
 
 def test_gravity_along_another_axis_gets_a_world_joint(tmp_path):

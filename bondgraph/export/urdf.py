@@ -42,9 +42,18 @@ its joint angle q (else the URDF joint would be a different one), labels met
 twice must agree (no closed loops), and every mass must belong to a body of
 the tree.  Anything else is a located :class:`~bondgraph.errors.ExportError`.
 
+A mobile root: without a fixed base, an angular velocity made of several
+rates through constant TFs (``DiffDrivePlatform``: the axle velocities of its
+wheels, (3.28)) is the root body; its origin velocity is the first point
+velocity made of the same rates.  It is written as a ``planar`` joint of a
+``world`` link (the base frame at q = 0), and each rate as a wheel: a
+``continuous`` joint at the hub (the point the other rates leave at rest),
+axis z x (hub velocity direction), with the wheel's mass and its spin
+inertia (the rotational inertias on the wheel angle's flow).  The rolling
+constraint itself cannot be said in URDF (a comment says so).
+
 Not in the URDF: joint limits (the model has none: joints are
-``continuous``), rotor inertias on joint drives, springs and dampers.  A
-mobile base (``DiffDrivePlatform``) is refused for now (see docs/cli.md).
+``continuous``), rotor inertias on joint drives, springs and dampers.
 """
 from __future__ import annotations
 
@@ -565,7 +574,7 @@ def _wheels(model: Model, b: _Builder, mob: int, parts: list) -> None:
         d = V[k] + np.cross(W[k], hub)
         if np.abs(rows @ r2 - rhs).max() > 1e-9 or abs(np.linalg.norm(d) - 1) > 1e-9 or abs(d[2]) > 1e-9:
             _fail("the wheel rates of the mobile base are not those of wheels rolling on the plane "
-                  "(no hub point found)", b.m.elements[b.joints[k].name] if False else root.joint.element)
+                  "(no hub point found)", b.joints[k])
         angle = None
         for bond in model.bonds:
             lab = b.labels.get(bond.index)
