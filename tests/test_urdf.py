@@ -371,6 +371,13 @@ model Welded {
     assert info.value.span is not None and info.value.span.line == 4
 
 
+def test_a_tree_without_a_base_is_a_located_error():
+    with pytest.raises(ExportError) as info:
+        export_urdf(load_model(ROOT / "library" / "hand.bg", top="Hand"))
+    assert "has revolute joints but no base: bond the base ports" in info.value.message
+    assert info.value.span.file.endswith("hand.bg") and info.value.span.line > 1
+
+
 def test_a_body_off_the_tree_is_a_located_error():
     from bondgraph.lang import load_model_text
 

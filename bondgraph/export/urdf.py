@@ -487,6 +487,9 @@ def urdf_tree(model: Model) -> UrdfTree:
     """Recover the kinematic and inertial tree of ``model`` (see the module docstring)."""
     b = _Builder(model)
     b.seed()
+    if len(b.bodies) == 1 and b.joints and not b.fixed:
+        _fail(f"model '{model.name}' has revolute joints but no base: bond the base ports of its "
+              "tree to a FixedBase (zero rot3/trans3 flow sources) or to a DiffDrivePlatform", model)
     if len(b.bodies) == 1:
         _fail(f"model '{model.name}' has no mechanical tree: no revolute joint (a TF from a joint "
               "rate to a rot3 angular velocity) on a fixed base (zero rot3/trans3 flow sources, "
@@ -738,7 +741,7 @@ def _f(x: float) -> str:
     x = float(x)
     if abs(x) < 1e-300:
         x = 0.0
-    return repr(x)
+    return format(x, ".15g")
 
 
 def _v(xs) -> str:
