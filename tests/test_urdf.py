@@ -401,3 +401,18 @@ model Loose {
         export_urdf(load_model_text(text, "loose.bg"))
     assert "'body.inertia' is a 3-D inertia not connected to the tree" in info.value.message
     assert info.value.span is not None and info.value.span.file.endswith("rigid_link.bg")
+
+
+def test_origin_rpy_round_trips_near_gimbal_lock():
+    # the exporter's roll-pitch-yaw, rebuilt by this file's own Rz Ry Rx, at and near pitch = +-90 deg
+    from bondgraph.export.urdf import _rpy as to_rpy
+
+    rng = np.random.default_rng(8)
+    for k in range(300):
+        r, p, y = rng.uniform(-3, 3, 3)
+        if k % 3 == 0:
+            p = math.copysign(math.pi / 2, p)
+        elif k % 3 == 1:
+            p = math.copysign(math.pi / 2, p) * (1 - 1e-13)
+        R = _rpy(r, p, y)
+        assert np.abs(_rpy(*to_rpy(R)) - R).max() < 1e-14

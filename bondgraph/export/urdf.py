@@ -726,14 +726,19 @@ def _gravity(b: _Builder):
 
 # ------------------------------------------------------------------ writing
 def _rpy(R) -> tuple[float, float, float]:
-    """Roll, pitch, yaw with R = Rz(yaw) Ry(pitch) Rx(roll) (the URDF convention)."""
+    """Roll, pitch, yaw with R = Rz(yaw) Ry(pitch) Rx(roll) (the URDF convention).
+
+    Yaw and pitch from the first column; roll from what is left,
+    Ry(pitch)^T Rz(yaw)^T R = Rx(roll), which stays exact near pitch = +-90 deg.
+    """
+    R = np.asarray(R, float)
+    yaw = math.atan2(R[1, 0], R[0, 0]) if abs(R[1, 0]) + abs(R[0, 0]) > 0 else 0.0
     pitch = math.atan2(-R[2, 0], math.hypot(R[0, 0], R[1, 0]))
-    if math.hypot(R[0, 0], R[1, 0]) < 1e-12:
-        roll = 0.0
-        yaw = math.atan2(-R[0, 1], R[1, 1])
-    else:
-        roll = math.atan2(R[2, 1], R[2, 2])
-        yaw = math.atan2(R[1, 0], R[0, 0])
+    cy, sy, cp, s_p = math.cos(yaw), math.sin(yaw), math.cos(pitch), math.sin(pitch)
+    rz = np.array([[cy, -sy, 0.0], [sy, cy, 0.0], [0.0, 0.0, 1.0]])
+    ry = np.array([[cp, 0.0, s_p], [0.0, 1.0, 0.0], [-s_p, 0.0, cp]])
+    rest = ry.T @ rz.T @ R
+    roll = math.atan2(rest[2, 1], rest[1, 1])
     return roll, pitch, yaw
 
 
