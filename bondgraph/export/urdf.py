@@ -186,20 +186,16 @@ class _Numbers:
 
     def depends(self, el: Element) -> set:
         """The integrators the element's value depends on (through signals)."""
-        out, stack, seen = set(), list(el.value.free_symbols), set()
-        defs = {}
-        for syms, exprs, _ in self.model.definitions.values():
-            for s, e in zip(syms, exprs):
-                defs[s] = e
-        while stack:
-            s = stack.pop()
-            if s in seen:
-                continue
-            seen.add(s)
-            if s in self.int_syms:
-                out.add(s)
-            elif s in defs:
-                stack.extend(defs[s].free_symbols)
+        if not hasattr(self, "_deps"):
+            # definitions come in order, each using only earlier ones: one pass
+            self._deps = {s: frozenset([s]) for s in self.int_syms}
+            for syms, exprs, _ in self.model.definitions.values():
+                for sym, e in zip(syms, exprs):
+                    self._deps[sym] = frozenset().union(
+                        *[self._deps.get(x, frozenset()) for x in e.free_symbols])
+        out = set()
+        for s in el.value.free_symbols:
+            out |= self._deps.get(s, frozenset())
         return out
 
 
