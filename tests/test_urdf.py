@@ -416,3 +416,19 @@ def test_origin_rpy_round_trips_near_gimbal_lock():
             p = math.copysign(math.pi / 2, p) * (1 - 1e-13)
         R = _rpy(r, p, y)
         assert np.abs(_rpy(*to_rpy(R)) - R).max() < 1e-14
+
+
+def test_a_chain_built_in_python_is_read_the_same_way():
+    # bondgraph.mechanics names its elements differently (link1.J, link1.m ...): the
+    # tree is recovered from what the elements do, not from their names
+    from bondgraph.mechanics import add_serial_chain
+    from bondgraph.model import Model
+
+    table = random_chain(5, 21)
+    m = Model("pychain")
+    add_serial_chain(m, table)
+    robot = UrdfRobot(export_urdf(m))
+    ref = LagrangeModel.from_dict(table)
+    # at a fixed base add_serial_chain drops the first row's a, d (a constant shift of
+    # the whole chain, which changes neither M nor G)
+    _compare(robot, [f"q{i}" for i in range(1, 6)], ref.mass_matrix, ref.gravity, seed=9)
