@@ -67,7 +67,7 @@ import sympy as sp
 from ..errors import ExportError
 from ..model import Bond, Element, Model
 
-__all__ = ["UrdfTree", "urdf_tree", "export_urdf", "write_urdf"]
+__all__ = ["UrdfBody", "UrdfJoint", "UrdfTree", "urdf_tree", "render_urdf", "export_urdf", "write_urdf"]
 
 TOL = 1e-9
 
@@ -795,9 +795,11 @@ def render_urdf(tree: UrdfTree, source: str = "") -> str:
         lines.append(f"<!-- not exported: {note} -->")
     lines.append(f"<robot name={quoteattr(_safe(tree.name))}>")
     if root_rot is not None:
-        lines.append('  <link name="world"/>')
-        lines.append(f'  <joint name="world_to_{bodies[0].name}" type="fixed">')
-        lines.append('    <parent link="world"/>')
+        names = {b.name for b in bodies} | {b.joint.name for b in bodies if b.joint is not None}
+        world = next(w for w in ("world", "world_frame", "world_frame_0") if w not in names)
+        lines.append(f"  <link name={quoteattr(world)}/>")
+        lines.append(f"  <joint name={quoteattr(world + '_to_' + bodies[0].name)} type=\"fixed\">")
+        lines.append(f"    <parent link={quoteattr(world)}/>")
         lines.append(f"    <child link={quoteattr(bodies[0].name)}/>")
         lines.append(f'    <origin xyz="0 0 0" rpy="{_v(_rpy(root_rot))}"/>')
         lines.append("  </joint>")
