@@ -432,3 +432,53 @@ def test_a_chain_built_in_python_is_read_the_same_way():
     # at a fixed base add_serial_chain drops the first row's a, d (a constant shift of
     # the whole chain, which changes neither M nor G)
     _compare(robot, [f"q{i}" for i in range(1, 6)], ref.mass_matrix, ref.gravity, seed=9)
+
+
+def test_two_children_on_a_zero_junction_port_are_refused():
+    # MDHChain.base_v is a 0-junction (velocities add there): a second chain bonded to
+    # it is a different model (issue 10), and the exporter says where
+    from bondgraph.lang import load_model_text
+
+    text = """
+import mdh_chain
+import finger
+model Two {
+    FixedBase palm
+    Finger f1
+    Finger f2
+    palm.w -> f1.base_w
+    palm.v -> f1.base_v
+    f1.base_w -> f2.base_w
+    f1.base_v -> f2.base_v
+}
+"""
+    with pytest.raises(ExportError) as info:
+        export_urdf(load_model_text(text, "two.bg"))
+    msg = info.value.message
+    assert "is not fixed by any point velocity of its parent" in msg and "0-junction" in msg
+    assert info.value.span is not None
+
+
+def test_a_closed_kinematic_loop_is_refused():
+    from bondgraph.lang import load_model_text
+
+    text = """
+import mdh_chain
+import finger
+import mount
+model Loop {
+    FixedBase palm
+    Finger f
+    palm.w -> f.base_w
+    palm.v -> f.base_v
+    Mount back
+    f.chain.link[4].w -> back.parent_w
+    f.chain.link[4].next -> back.parent_v
+    back.w -> f.chain.link[2].w
+    back.v -> f.chain.link[2].next
+}
+"""
+    with pytest.raises(ExportError) as info:
+        export_urdf(load_model_text(text, "loop.bg"))
+    assert "close a kinematic loop" in info.value.message
+    assert info.value.span is not None

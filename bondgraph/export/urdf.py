@@ -228,6 +228,7 @@ class _Builder:
         self.work: list[Element] = []
         self.modulated: list = []              # (TF, output bond)
         self.fixed = True
+        self.closed: set = set()
         self.tf_vals: dict[str, np.ndarray] = {}
 
     # -------------------------------------------------------------- labels
@@ -239,14 +240,14 @@ class _Builder:
         return self.tf_vals[el.name]
 
     def assign(self, b: Bond, lab: _Label, where: Element) -> None:
-        lab = self.birth(lab, where, _domain(b))
         old = self.labels.get(b.index)
-        if old is not None:
+        if old is not None:     # compared before any new body is made of it
             if not self.agree(old, lab):
                 _fail(f"'{where.name}': the velocities around it close a kinematic loop or "
                       "constrain the tree (two different velocities on one bond); a URDF tree "
                       "cannot hold it", where)
             return
+        lab = self.birth(lab, where, _domain(b))
         self.labels[b.index] = lab
         self.work.append(b.tail.element)
         self.work.append(b.head.element)
@@ -305,6 +306,8 @@ class _Builder:
     def down(self, lab: _Label, k: int) -> _Label:
         """A label on body k's parent, re-expressed on body k."""
         body = self.bodies[k]
+        if body.mobile:
+            raise ExportError("a velocity of the world added to the mobile base's")
         R = body.R
         right = lab.A[:, 3:]
         if body.p is None:
@@ -382,6 +385,9 @@ class _Builder:
                 self.assign(b, lab, el)
             return
         unknown = [b for b in bonds if b.index not in self.labels]
+        if not unknown and el.name not in self.closed:
+            self.closed.add(el.name)
+            self.check_sum(el)
         if len(unknown) != 1:
             return
         u = unknown[0]
@@ -404,6 +410,29 @@ class _Builder:
         c = {j: v for j, v in c.items() if np.abs(v).max() > TOL}
         self.assign(u, _Label(body, A, c, src), el)
 
+    def check_sum(self, el: Element) -> None:
+        """Every bond of a 0-junction is known: their flows must add up to zero."""
+        rates = set().union(*[set(bd.mobile) for bd in self.bodies if bd.mobile])
+        if any(self.labels[b.index].body is None and set(self.labels[b.index].c) & rates
+               for b in el.bonds):
+            return   # the mobile root's own rates: (3.28) itself, which defines the root
+        try:
+            labs = self.common([self.labels[b.index] for b in el.bonds])
+        except ExportError:
+            labs = None
+        if labs is not None:
+            tot = _Label(labs[0].body, 0 * labs[0].A, {})
+            for b, lab in zip(el.bonds, labs):
+                s = 1.0 if b.points_into(el) else -1.0
+                tot.A = tot.A + s * lab.A
+                for j, v in lab.c.items():
+                    tot.c[j] = tot.c.get(j, 0) + s * v
+            zero = _Label(tot.body, 0 * tot.A, {})
+            if tot.close(zero):
+                return
+        _fail(f"'{el.name}': the velocities on this 0-junction do not add up (a closed kinematic "
+              "loop, or two bodies bonded where velocities add); a URDF tree cannot hold it", el)
+
     def two_port(self, el: Element) -> None:
         b1, b2 = el.ports[0].bond, el.ports[1].bond
         if b1 is None or b2 is None:
@@ -411,14 +440,14 @@ class _Builder:
         M = self.tf(el)
         s1 = 1.0 if b1.points_into(el) else -1.0
         s2 = 1.0 if not b2.points_into(el) else -1.0
-        if b1.index in self.labels and b2.index not in self.labels:
+        if b1.index in self.labels:
             lab = self.labels[b1.index]
             k = s1 * s2
             src = lab.src | ({el.name} if M.shape == (3, 1) else frozenset())
             out = _Label(lab.body, k * M @ lab.A, {j: k * M @ v for j, v in lab.c.items()}, src)
             if lab.body is None and not out.c:
                 return
-            self.assign(b2, out, el)
+            self.assign(b2, out, el)    # checks the label already there, if any
         elif b2.index in self.labels and b1.index not in self.labels:
             if M.shape[0] != M.shape[1] or abs(np.linalg.det(M)) < 1e-12:
                 return
@@ -491,6 +520,11 @@ def urdf_tree(model: Model) -> UrdfTree:
               "rate to a rot3 angular velocity) on a fixed base (zero rot3/trans3 flow sources, "
               "FixedBase); export-urdf exports RevoluteJoint/RigidLink trees (MDHChain, MDHTree, "
               "Finger, Hand)", model)
+    for k, body in enumerate(b.bodies[1:], start=1):
+        if body.p is None:
+            _fail(f"the origin of the body moved by '{body.joint.element.name}' is not fixed by any "
+                  "point velocity of its parent (is the joint's v_prev bonded to a 0-junction that "
+                  "has other children? velocities add there)", body.joint.element)
     skipped = []
     mob = next((k for k, bd in enumerate(b.bodies) if bd.mobile), None)
     wheel_parts = []
@@ -532,10 +566,6 @@ def urdf_tree(model: Model) -> UrdfTree:
             b.bodies[lab.body].wrench += s * lab.A.T @ e
     if mob is not None:
         _wheels(model, b, mob, wheel_parts)
-    for k, body in enumerate(b.bodies[1:], start=1):
-        if body.p is None:
-            _fail(f"the origin of the body moved by '{body.joint.element.name}' is not fixed by any "
-                  "point velocity of its parent", body.joint.element)
     _check_modulated(model, b)
     _name(model, b)
     gravity = _gravity(b)
