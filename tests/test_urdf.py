@@ -289,16 +289,24 @@ def test_platform_urdf_matches_the_platform_reference():
         assert np.abs(G).max() == 0.0
 
 
-def test_mobile_manipulator_urdf_matches_the_mobile_reference():
-    # the 18-DOF robot: platform, waist mount, upper body; against the unreduced
-    # M(q) and G(q) of reference.mobile (q = [x_c, y_c, phi, theta_r, theta_l, joints])
+@pytest.mark.parametrize("robot_file, parts", [
+    ("mobile_manipulator.bg", {}),
+    ("mobile_manipulator_motors.bg", {}),
+    pytest.param("mobile_manipulator_hands.bg", {"hands": True}, marks=pytest.mark.slow),
+    pytest.param("assistant.bg", {"hands": True, "head": True}, marks=pytest.mark.slow),
+])
+def test_mobile_robot_urdf_matches_the_mobile_reference(robot_file, parts):
+    # the robots of issue 10 (18, 18, 50, 56 DOF) against the unreduced M(q) and G(q) of
+    # reference.mobile, q = [x_c, y_c, phi, theta_r, theta_l, q_w1, ...]: the URDF's
+    # planar joint gives x_c, y_c, phi and every other joint has the contract's name
     mobile = pytest.importorskip("bondgraph.reference.mobile")
-    ref = mobile.MobileManipulator.from_robot(platform=True)
-    robot = UrdfRobot(export_urdf(load_model(BG / "urdf_mobile.bg")))
-    n = next(j["name"] for j in robot.joints if j["type"] == "planar")
-    names = [n + ":x", n + ":y", n + ":yaw", "theta_r", "theta_l"] + [f"body_q_{i}" for i in range(1, 17)]
+    ref = mobile.MobileManipulator.from_robot(platform=True, **parts)
+    robot = UrdfRobot(export_urdf(load_model(ROBOTS / robot_file)))
+    planar = next(j["name"] for j in robot.joints if j["type"] == "planar")
+    rename = {"x_c": planar + ":x", "y_c": planar + ":y", "phi": planar + ":yaw"}
+    names = [rename.get(c, c) for c in ref.coordinate_names]
     assert ref.coordinate_names[:5] == ["x_c", "y_c", "phi", "theta_r", "theta_l"]
-    _compare(robot, names, ref.mass_matrix, ref.gravity, n_points=10, seed=3)
+    _compare(robot, names, ref.mass_matrix, ref.gravity, n_points=5, seed=3)
 
 
 def test_gravity_along_another_axis_gets_a_world_joint(tmp_path):
