@@ -710,7 +710,7 @@ def _name(model: Model, b: _Builder) -> None:
         if jt.kind == "planar":
             rot = [m for m in body.members if b.m.elements[m].dim == 3]
             body.name = unique(_safe(rot[0].rpartition(".")[0]) if rot else "base_link")
-            jt.name = unique(body.name + "_planar")
+            jt.name = unique("planar_base")
             continue
         cands = outputs.get(jt.integrator or "", [])
         top = [c for c in cands if "." not in c]
