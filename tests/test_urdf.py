@@ -16,6 +16,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+import sympy as sp
+from hypothesis import HealthCheck, given, settings
+from hypothesis import strategies as st
 
 from bondgraph.cli import main
 from bondgraph.errors import ExportError
@@ -490,3 +493,39 @@ model Loop {
         export_urdf(load_model_text(text, "loop.bg"))
     assert "close a kinematic loop" in info.value.message
     assert info.value.span is not None
+
+
+# ------------------------------------------------------------------ mutations
+_FINGER = None
+
+
+def _finger_model():
+    global _FINGER
+    if _FINGER is None:
+        _FINGER = load_model(ROBOTS / "finger.bg")
+    return _FINGER
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(data=st.data())
+def test_mutated_models_raise_only_export_errors(data):
+    # cut bonds and scramble constant moduli of the finger: the exporter either writes a
+    # URDF that ElementTree reads, or raises ExportError; never anything else
+    import copy
+
+    m = copy.deepcopy(_finger_model())
+    for _ in range(data.draw(st.integers(0, 2))):
+        bond = m.bonds[data.draw(st.integers(0, len(m.bonds) - 1))]
+        for port in (bond.tail, bond.head):
+            port.bond = None
+        m.bonds.remove(bond)
+    tfs = [e for e in m.elements.values() if e.kind == "TF" and not e.value.free_symbols]
+    for _ in range(data.draw(st.integers(0, 2))):
+        el = tfs[data.draw(st.integers(0, len(tfs) - 1))]
+        r, c = el.value.shape
+        el.value = sp.Matrix(r, c, data.draw(st.lists(st.floats(-2, 2), min_size=r * c, max_size=r * c)))
+    try:
+        text = export_urdf(m)
+    except ExportError:
+        return
+    ET.fromstring(text)

@@ -738,8 +738,9 @@ def _gravity(b: _Builder):
             continue
         m, c, _ = inert
         g_body = body.wrench[3:] / m
-        if np.abs(body.wrench[:3] - m * np.cross(c, g_body)).max() > 1e-9 * max(1.0, m * np.abs(g_body).max()):
-            return None
+        scale = m * np.abs(g_body).max() * max(np.abs(c).max(), 1e-6)
+        if np.abs(body.wrench[:3] - m * np.cross(c, g_body)).max() > 1e-9 * scale + 1e-300:
+            return None     # a torque that is not the weight's
         gs.append(Rw[k] @ g_body)
     if not gs:
         return None
