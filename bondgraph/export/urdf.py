@@ -39,8 +39,8 @@ its origin, both in its own frame) and of the joint rates::
 
 Checks made on the way: a modulated rotation must be R(0) Rot(axis, q) in
 its joint angle q (else the URDF joint would be a different one), labels met
-twice must agree (no closed loops), and every mass must belong to a body of
-the tree.  Anything else is a located :class:`~bondgraph.errors.ExportError`.
+twice must agree and a 0-junction whose flows are all known must add up (no
+closed loops), and every mass must belong to a body of the tree.  Anything else is a located :class:`~bondgraph.errors.ExportError`.
 
 A mobile root: without a fixed base, an angular velocity made of several
 rates through constant TFs (``DiffDrivePlatform``: the axle velocities of its
@@ -122,7 +122,8 @@ class UrdfBody:
 
 @dataclass
 class UrdfTree:
-    """The recovered tree: bodies[0] is the fixed base; gravity in its frame."""
+    """The recovered tree: bodies[0] is the fixed base (or the world of a mobile root);
+    gravity in its frame, or None when the forces are not one uniform field."""
 
     name: str
     bodies: list
@@ -224,7 +225,7 @@ class _Builder:
         self.num = _Numbers(model)
         self.labels: dict[int, _Label] = {}
         self.bodies: list[UrdfBody] = []
-        self.joints: list[UrdfJoint] = []      # leaders and followers, in order of discovery
+        self.joints: list[Element] = []        # the axis TF of each independent rate (leader)
         self.work: list[Element] = []
         self.modulated: list = []              # (TF, output bond)
         self.fixed = True
