@@ -529,3 +529,11 @@ def test_mutated_models_raise_only_export_errors(data):
     except ExportError:
         return
     ET.fromstring(text)
+
+
+def test_cli_help(capsys):
+    assert main(["export-urdf", "--help"]) == 0
+    out = capsys.readouterr().out
+    assert "usage: bondgraph export-urdf" in out and "exit codes" in out
+    assert main(["--help"]) == 0
+    assert "export-urdf" in capsys.readouterr().out
