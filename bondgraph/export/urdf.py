@@ -774,7 +774,8 @@ def _f(x: float) -> str:
     x = float(x)
     if abs(x) < 1e-300:
         x = 0.0
-    return format(x, ".15g")
+    text = repr(x)     # the shortest text that reads back as the same double
+    return text[:-2] if text.endswith(".0") else text
 
 
 def _v(xs) -> str:
