@@ -948,9 +948,10 @@ def build_parser() -> argparse.ArgumentParser:
 
     p = add("export-urdf", "write the kinematic and inertial tree of a mechanical model as URDF",
             "Recover the tree of rigid bodies and revolute joints of FILE (RevoluteJoint/RigidLink "
-            "trees: MDHChain, MDHTree, Finger, Hand, mounts) on its fixed base and write it as URDF: "
-            "links with mass, COM and inertia about the COM, continuous joints with origin and axis, "
-            "mimic joints for coupled ones. See docs/cli.md.")
+            "trees: MDHChain, MDHTree, Finger, Hand, mounts) on its fixed base or DiffDrivePlatform "
+            "and write it as URDF: links with mass, COM and inertia about the COM, continuous joints "
+            "with origin and axis, mimic joints for coupled ones, a planar root for the platform. "
+            "See docs/cli.md.")
     p.add_argument("-o", "--output", required=True, metavar="OUT.urdf", help="the .urdf file to write")
     p.set_defaults(func=cmd_export_urdf)
 
