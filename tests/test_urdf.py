@@ -89,6 +89,12 @@ class UrdfRobot:
                                                      float(mimic.get("offset", 0))),
             })
             children.add(j.find("child").get("link"))
+        # a well-formed URDF tree: unique names, known links, one parent per link
+        assert len(self.links) == len(root.findall("link"))
+        assert len({j["name"] for j in self.joints}) == len(self.joints)
+        assert all(j["parent"] in self.links and j["child"] in self.links for j in self.joints)
+        assert len(children) == len(self.joints)
+        assert all(j["type"] in ("continuous", "revolute", "planar", "fixed") for j in self.joints)
         roots = [n for n in self.links if n not in children]
         assert len(roots) == 1, roots
         self.root = roots[0]
