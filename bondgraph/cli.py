@@ -782,7 +782,9 @@ def cmd_export_urdf(args, progress: Progress) -> int:
     with progress.step("recovering the kinematic tree"):
         from .export.urdf import write_urdf
 
-        write_urdf(model, out, inputs=inputs, source=Path(args.file).name)
+        warnings = write_urdf(model, out, inputs=inputs, source=Path(args.file).name)
+    for text in warnings:
+        print(f"{args.file}: warning: {text}", file=sys.stderr)
     progress.note(f"wrote {out}")
     return EXIT_OK
 

@@ -543,3 +543,39 @@ def test_cli_help(capsys):
     assert "usage: bondgraph export-urdf" in out and "exit codes" in out
     assert main(["--help"]) == 0
     assert "export-urdf" in capsys.readouterr().out
+
+
+@pytest.mark.parametrize("follows", [True, False])
+def test_gravity_that_does_not_follow_a_mounted_tree_is_a_warning(follows):
+    # a finger mounted on a 1-joint chain with a horizontal axis: its R_base must turn
+    # with that joint (the issue-10 kind of silent error); at q = 0 both versions agree
+    # (the lower link's world orientation is Rx(pi/2) there)
+    from bondgraph.lang import load_model_text
+
+    lower = {"joints": [dict(random_chain(1, 4)["joints"][0], alpha=math.pi / 2, theta_offset=0.0,
+                             a=0.0, d=0.0)],
+             "tip": {"parent": 0, "alpha": 0.0, "a": 0.1, "d": 0.0, "theta_offset": 0.0}}
+    text = f"""
+import mdh_chain
+import finger
+import mount
+model Carried {{
+    data L = "data/finger.json"
+    FixedBase base
+    MDHChain lower(F = L)
+    base.w -> lower.base_w
+    base.v -> lower.base_v
+    Mount m(p = [0.1, 0, 0])
+    lower.tip_w -> m.parent_w
+    lower.tip_v -> m.parent_v
+    Finger upper(R_base = {'lower.R0[1]' if follows else 'rotx(pi / 2)'})
+    m.w -> upper.base_w
+    m.v -> upper.base_v
+    Se t = 0
+    t -> lower.joint[1].drive
+}}
+"""
+    out = export_urdf(load_model_text(text, "carried.bg", data={"L": lower}))
+    UrdfRobot(out)
+    warned = "<!-- warning: the model's gravity forces follow the tree at q = 0 but not" in out
+    assert warned != follows

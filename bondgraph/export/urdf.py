@@ -129,6 +129,7 @@ class UrdfTree:
     bodies: list
     gravity: np.ndarray | None
     skipped: list
+    warnings: list = field(default_factory=list)
 
 
 def _domain(b: Bond) -> str | None:
@@ -230,6 +231,7 @@ class _Builder:
         self.modulated: list = []              # (TF, output bond)
         self.fixed = True
         self.closed: set = set()
+        self.forces: list = []                 # (body, s A^T, Se): the wrench of each force
         self.tf_vals: dict[str, np.ndarray] = {}
 
     # -------------------------------------------------------------- labels
@@ -565,12 +567,36 @@ def urdf_tree(model: Model) -> UrdfTree:
                 continue
             s = 1.0 if not bond.points_into(el) else -1.0
             b.bodies[lab.body].wrench += s * lab.A.T @ e
+            b.forces.append((lab.body, s * lab.A.T, el))
     if mob is not None:
         _wheels(model, b, mob, wheel_parts)
-    _check_modulated(model, b)
+    qs = _check_modulated(model, b)      # leaves the values at a random configuration
     _name(model, b)
     gravity = _gravity(b)
-    return UrdfTree(model.name, b.bodies, gravity, skipped)
+    warnings = []
+    if gravity is None and any(np.abs(bd.wrench).max() > 0 for bd in b.bodies):
+        warnings.append("the model's forces on its bodies are not the weights m g of one uniform "
+                        "gravity field at q = 0; the URDF says nothing about gravity")
+    elif gravity is not None:
+        # the same field at another configuration: R0 signals that follow the tree
+        wrench = {k: np.zeros(6) for k in range(len(b.bodies))}
+        for k, AT, el in b.forces:
+            wrench[k] = wrench[k] + AT @ b.num.force(el)
+        g_q = _gravity(b, {k: jt_angle(b.bodies[k], qs) for k in range(1, len(b.bodies))}, wrench)
+        if g_q is None or np.abs(g_q - gravity).max() > 1e-9 * max(1.0, np.abs(gravity).max()):
+            warnings.append("the model's gravity forces follow the tree at q = 0 but not at another "
+                            "configuration: a body's world orientation (R0, R_base, R_palm of a "
+                            "mounted tree) does not turn with the joints that carry it")
+    b.num.at({})
+    return UrdfTree(model.name, b.bodies, gravity, skipped, warnings)
+
+
+def jt_angle(body: "UrdfBody", qs: dict) -> float:
+    """A body's joint angle for the leader angles ``qs`` (0 for the root and wheels)."""
+    jt = body.joint
+    if jt is None or jt.kind != "continuous":
+        return 0.0
+    return jt.multiplier * qs[jt.leader]
 
 
 def _wheels(model: Model, b: _Builder, mob: int, parts: list) -> None:
@@ -641,7 +667,7 @@ def _wheels(model: Model, b: _Builder, mob: int, parts: list) -> None:
         b.bodies.append(body)
 
 
-def _check_modulated(model: Model, b: _Builder) -> None:
+def _check_modulated(model: Model, b: _Builder) -> dict:
     """Each modulated TF must turn by Rot(axis, q) with q its own joint's angle."""
     rng = np.random.default_rng(12345)
     integ, rate = {}, {}
@@ -682,7 +708,7 @@ def _check_modulated(model: Model, b: _Builder) -> None:
         if not _is_rotation(M0) or np.abs(Mq @ M0.T - want).max() > 1e-8:
             _fail(f"'{el.name}' is not a rotation by its joint angle about the joint axis: the "
                   "joint cannot be written as a URDF revolute joint", el)
-    b.num.at({})
+    return qs
 
 
 def _safe(name: str) -> str:
@@ -723,24 +749,31 @@ def _name(model: Model, b: _Builder) -> None:
         body.name = unique(_safe(link) if link else jt.name + "_link")
 
 
-def _gravity(b: _Builder):
-    """Gravity in the base frame, when every body's forces are m g (else None)."""
+def _gravity(b: _Builder, angles: dict | None = None, wrenches: dict | None = None):
+    """Gravity in the base frame, when every body's forces are m g (else None).
+
+    ``angles`` (body -> joint angle) and ``wrenches`` (body -> the forces' wrench)
+    give another configuration than q = 0.
+    """
     gs = []
     Rw = {0: np.eye(3)}
     for k, body in enumerate(b.bodies):
         if k:
             Rw[k] = Rw[body.parent] @ body.R
+            if angles is not None and body.joint.kind == "continuous":
+                Rw[k] = Rw[k] @ _rot(body.joint.axis, angles[k])
         if body.joint is not None and body.joint.kind == "wheel":
             continue     # a wheel's weight does no work on the plane: the model has none
+        wrench = body.wrench if wrenches is None else wrenches[k]
         inert = _inertial(body)
         if inert is None:
-            if np.abs(body.wrench).max() > 0:
+            if np.abs(wrench).max() > 0:
                 return None
             continue
         m, c, _ = inert
-        g_body = body.wrench[3:] / m
+        g_body = wrench[3:] / m
         scale = m * np.abs(g_body).max() * max(np.abs(c).max(), 1e-6)
-        if np.abs(body.wrench[:3] - m * np.cross(c, g_body)).max() > 1e-9 * scale + 1e-300:
+        if np.abs(wrench[:3] - m * np.cross(c, g_body)).max() > 1e-9 * scale + 1e-300:
             return None     # a torque that is not the weight's
         gs.append(Rw[k] @ g_body)
     if not gs:
@@ -809,7 +842,7 @@ def render_urdf(tree: UrdfTree, source: str = "") -> str:
     g = tree.gravity
     root_rot = None
     if g is None:
-        lines.append("<!-- gravity: the model's forces are not one uniform field; not checked -->")
+        lines.append("<!-- gravity: none found (see the warnings, if any) -->")
     elif np.linalg.norm(g) == 0:
         lines.append("<!-- gravity: none in the model -->")
     else:
@@ -826,6 +859,8 @@ def render_urdf(tree: UrdfTree, source: str = "") -> str:
                         _rot(np.array([1.0, 0.0, 0.0]), math.pi))
     for note in tree.skipped:
         lines.append(f"<!-- not exported: {note} -->")
+    for note in tree.warnings:
+        lines.append(f"<!-- warning: {note} -->")
     lines.append(f"<robot name={quoteattr(_safe(tree.name))}>")
     if root_rot is not None:
         names = {b.name for b in bodies} | {b.joint.name for b in bodies if b.joint is not None}
@@ -884,8 +919,11 @@ def export_urdf(model: Model, source: str = "") -> str:
     return render_urdf(urdf_tree(model), source)
 
 
-def write_urdf(model: Model, path, *, inputs=(), source: str = "") -> None:
-    """Write the URDF atomically (:mod:`bondgraph.fileio`), never over an input."""
+def write_urdf(model: Model, path, *, inputs=(), source: str = "") -> list:
+    """Write the URDF atomically (:mod:`bondgraph.fileio`), never over an input;
+    returns the warnings (also written as comments)."""
     from ..fileio import write_text
 
-    write_text(path, export_urdf(model, source), inputs=inputs, option="-o")
+    tree = urdf_tree(model)
+    write_text(path, render_urdf(tree, source), inputs=inputs, option="-o")
+    return list(tree.warnings)
