@@ -640,51 +640,73 @@ class _Builder:
         self.owner[owner] = eq
         self.eqs.append(eq)
 
-    def add_vec(self, owners: sp.Matrix, exprs: sp.Matrix, origin: str) -> None:
-        exprs = sp.Matrix(exprs)
-        if exprs.shape != owners.shape:
-            if exprs.shape == (1, 1):
-                exprs = sp.Matrix([exprs[0, 0]] * len(owners))
-            else:
-                raise EquationError(f"{origin}: value has shape {exprs.shape}, expected {owners.shape}",
-                                    span=_span_of(self.model, self.cg, origin), path=origin)
-        for o, e in zip(owners, exprs):
+    def add_vec(self, owners: list, exprs: Any, origin: str) -> None:
+        """``owners[k] = exprs[k]``; a single expression (or a 1x1 value) serves every component."""
+        for o, e in zip(owners, self.column(exprs, len(owners), origin)):
             self.add(o, e, "assign", origin)
 
-    def add_res(self, owners: sp.Matrix, residuals: sp.Matrix, origin: str) -> None:
+    def add_res(self, owners: list, residuals: list, origin: str) -> None:
         for o, r in zip(owners, residuals):
             self.add(o, r, "residual", origin)
 
-    def state_vec(self, el: Element, var: str | None) -> sp.Matrix:
+    def column(self, v: Any, n: int, origin: str) -> list:
+        """``v`` (an expression, a list, or a Matrix value) as a list of ``n`` expressions.
+
+        A scalar or 1x1 value is repeated for every component; any other shape
+        than ``(n, 1)`` is an error at ``origin``.
+        """
+        if isinstance(v, list):
+            if len(v) == n:
+                return v
+            v = sp.Matrix(v)
+        elif isinstance(v, tuple):
+            v = sp.Matrix(v)
+        elif not isinstance(v, sp.MatrixBase):
+            return [sp.sympify(v)] * n
+        shape = v.shape
+        if shape == (1, 1):
+            return [v[0, 0]] * n
+        if shape == (n, 1):
+            return list(v)
+        raise EquationError(f"{origin}: value has shape {shape}, expected {(n, 1)}",
+                            span=_span_of(self.model, self.cg, origin), path=origin)
+
+    def state_vec(self, el: Element, var: str | None) -> list:
         base = el.name if var is None else f"{el.name}.{var}"
         if el.dim == 1:
             syms = [sp.Symbol(base, real=True)]
         else:
             syms = [sp.Symbol(f"{base}[{k}]", real=True) for k in range(el.dim)]
-        names = [s.name for s in syms]
         init = el.initial
         if init is None:
             inits = [0.0] * el.dim
+        elif isinstance(init, (list, tuple, sp.MatrixBase)):
+            inits = list(sp.Matrix(init))
         else:
-            m = sp.Matrix(init) if isinstance(init, (list, tuple, sp.MatrixBase)) else sp.Matrix([init] * el.dim)
-            inits = list(m)
+            inits = [sp.sympify(init)] * el.dim
         domain = self.domains.get(el)
         if domain is None and el.bonds:
             domain = self.domains.get(el.bonds[0].other(el))
         kind = ({"Sf": "velocity", "Se": "effort"}[el.kind] if el.options.get("virtual") else el.kind)
         unit = STATE_UNITS.get((kind, domain))
-        for s, n, i in zip(syms, names, inits):
-            self.states.append(State(n, s, der(s), i, f"{el.kind}.{var}", el.name, unit))
-        return sp.Matrix(syms)
+        for s, i in zip(syms, inits):
+            self.states.append(State(s.name, s, der(s), i, f"{el.kind}.{var}", el.name, unit))
+        return syms
 
-    def dots(self, v: sp.Matrix, origin: str) -> sp.Matrix:
+    def dots(self, v: list, origin: str) -> list:
         out = []
         for s in v:
             self.need_dot.append((s, origin))
             out.append(dot(s))
-        return sp.Matrix(out)
+        return out
 
     # ----------------------------------------------------------- elements
+    # Bond variables are lists of symbols (one per component) and the element
+    # laws are written with plain sympy arithmetic on their entries: a scalar
+    # bond never builds a Matrix.  Each expression is built in the order the
+    # Matrix arithmetic it replaces used (``(sig*M) * v`` entry by entry,
+    # ``x * (1/a)`` for a division by a scalar, ``Add`` of the non-zero
+    # products for ``M v``), so the equations are the same expressions.
     def element(self, el: Element) -> None:
         cg = self.cg
         k = el.kind
@@ -693,7 +715,8 @@ class _Builder:
         if k in ("TF", "GY"):
             return self.two_port(el)
         b = el.bonds[0]
-        e, f = b.effort, b.flow
+        e, f = list(b.efforts), list(b.flows)
+        n = len(e)
         sig = 1 if b.points_into(el) else -1
         sets_e = cg.sets_effort(b, el)
         name = el.name
@@ -704,46 +727,48 @@ class _Builder:
         elif k == "C":
             if sets_e:  # integral
                 q = self.state_vec(el, "q")
-                self.add_vec(der_vec(q), sig * f, name)
+                self.add_vec([der(s) for s in q], _times(sig, f), name)
                 if el.law is not None and el.value is None:
-                    self.add_vec(e, _mat(el.law(_unvec(q))), name)
+                    self.add_vec(e, self.column(el.law(_unvec(q)), n, name), name)
                 else:
                     self.add_linear_solve(e, el.value, q, name)
             else:  # derivative: f = sig * C de/dt
-                self.add_vec(f, sig * el.value * self.dots(e, name), name)
+                self.add_vec(f, _matvec(_scaled(sig, el.value), self.dots(e, name)), name)
         elif k == "I":
             if not sets_e:  # integral
                 p = self.state_vec(el, "p")
-                self.add_vec(der_vec(p), sig * e, name)
+                self.add_vec([der(s) for s in p], _times(sig, e), name)
                 if el.law is not None and el.value is None:
-                    self.add_vec(f, sig * _mat(el.law(_unvec(p))), name)
+                    self.add_vec(f, _times(sig, self.column(el.law(_unvec(p)), n, name)), name)
                 else:
-                    self.add_linear_solve(f, el.value, sig * p, name)
+                    self.add_linear_solve(f, el.value, _times(sig, p), name)
             else:  # derivative: e = I df/dt
-                self.add_vec(e, el.value * self.dots(f, name), name)
+                self.add_vec(e, _matvec(el.value, self.dots(f, name)), name)
         elif k == "R":
             if sets_e:  # resistance causality: e = R (sig f)
                 if el.law is not None:
-                    self.add_vec(e, _mat(el.law(_unvec(sig * f))), name)
+                    self.add_vec(e, self.column(el.law(_unvec(_times(sig, f))), n, name), name)
                 else:
-                    self.add_vec(e, el.value * (sig * f), name)
+                    self.add_vec(e, _matvec(el.value, _times(sig, f)), name)
             else:  # conductance: f = sig R^-1 e
                 if el.inverse_law is not None:
-                    self.add_vec(f, sig * _mat(el.inverse_law(_unvec(e))), name)
+                    self.add_vec(f, _times(sig, self.column(el.inverse_law(_unvec(e)), n, name)), name)
                 elif el.value is not None:
-                    self.add_linear_solve(f, el.value, sig * e, name, scale=sig)
+                    self.add_linear_solve(f, el.value, _times(sig, e), name, scale=sig)
                 else:
-                    self.add_res(f, _mat(el.law(_unvec(sig * f))) - e, name)
+                    law = self.column(el.law(_unvec(_times(sig, f))), n, name)
+                    self.add_res(f, [a - x for a, x in zip(law, e)], name)
 
-    def add_linear_solve(self, out: sp.Matrix, A: sp.Matrix, rhs: sp.Matrix, origin: str, scale: int = 1) -> None:
+    def add_linear_solve(self, out: list, A: sp.Matrix, rhs: list, origin: str, scale: int = 1) -> None:
         """out = A^-1 rhs (times scale)."""
         if A.shape == (1, 1):
-            self.add_vec(out, scale * rhs / A[0, 0], origin)
+            inv = sp.S.One / A[0, 0]
+            self.add_vec(out, [r * inv for r in _times(scale, rhs)], origin)
         elif A.is_diagonal():
-            self.add_vec(out, sp.Matrix([scale * r / A[i, i] for i, r in enumerate(rhs)]), origin)
+            self.add_vec(out, [scale * r / A[i, i] for i, r in enumerate(rhs)], origin)
         else:
             # A (scale*out) - rhs = 0, solved as a small linear block at run time
-            self.add_res(out, A * (scale * out) - rhs, origin)
+            self.add_res(out, _minus(_matvec(A, _times(scale, out)), rhs), origin)
 
     def two_port(self, el: Element) -> None:
         cg = self.cg
@@ -751,36 +776,39 @@ class _Builder:
         s1 = 1 if b1.points_into(el) else -1
         s2 = 1 if not b2.points_into(el) else -1
         M = el.value
-        e1, f1, e2, f2 = b1.effort, b1.flow, b2.effort, b2.flow
+        e1, f1, e2, f2 = list(b1.efforts), list(b1.flows), list(b2.efforts), list(b2.flows)
         name = el.name
         at1 = cg.sets_effort(b1, el)
         at2 = cg.sets_effort(b2, el)
         orth = el.options.get("orthogonal", False)
+        scalar = M.shape == (1, 1)
         if el.kind == "TF":
             if at1:  # flow in at port 1, effort in at port 2
-                self.add_vec(f2, s2 * (M * (s1 * f1)), name)
-                self.add_vec(e1, M.T * e2, name)
+                self.add_vec(f2, _times(s2, _matvec(M, _times(s1, f1))), name)
+                self.add_vec(e1, _matvec(M, e2, transpose=True), name)
             else:  # e2 = M^-T e1 ; f1 = s1 M^-1 (s2 f2)
-                if M.shape == (1, 1):
-                    self.add_vec(e2, e1 / M[0, 0], name)
-                    self.add_vec(f1, s1 * (s2 * f2) / M[0, 0], name)
+                if scalar:
+                    inv = sp.S.One / M[0, 0]
+                    self.add_vec(e2, [x * inv for x in e1], name)
+                    self.add_vec(f1, [x * inv for x in _times(s1, _times(s2, f2))], name)
                 elif orth:
-                    self.add_vec(e2, M * e1, name)
-                    self.add_vec(f1, s1 * (M.T * (s2 * f2)), name)
+                    self.add_vec(e2, _matvec(M, e1), name)
+                    self.add_vec(f1, _times(s1, _matvec(M, _times(s2, f2), transpose=True)), name)
                 else:
-                    self.add_res(e2, M.T * e2 - e1, name)
-                    self.add_res(f1, M * (s1 * f1) - s2 * f2, name)
+                    self.add_res(e2, _minus(_matvec(M, e2, transpose=True), e1), name)
+                    self.add_res(f1, _minus(_matvec(M, _times(s1, f1)), _times(s2, f2)), name)
         else:
             if at1 and at2:  # flow causality
-                self.add_vec(e2, M * (s1 * f1), name)
-                self.add_vec(e1, M.T * (s2 * f2), name)
+                self.add_vec(e2, _matvec(M, _times(s1, f1)), name)
+                self.add_vec(e1, _matvec(M, _times(s2, f2), transpose=True), name)
             else:  # effort causality: f1 = s1 G^-1 e2 ; f2 = s2 G^-T e1
-                if M.shape == (1, 1):
-                    self.add_vec(f1, s1 * e2 / M[0, 0], name)
-                    self.add_vec(f2, s2 * e1 / M[0, 0], name)
+                if scalar:
+                    inv = sp.S.One / M[0, 0]
+                    self.add_vec(f1, [x * inv for x in _times(s1, e2)], name)
+                    self.add_vec(f2, [x * inv for x in _times(s2, e1)], name)
                 else:
-                    self.add_res(f1, M * (s1 * f1) - e2, name)
-                    self.add_res(f2, M.T * (s2 * f2) - e1, name)
+                    self.add_res(f1, _minus(_matvec(M, _times(s1, f1)), e2), name)
+                    self.add_res(f2, _minus(_matvec(M, _times(s2, f2), transpose=True), e1), name)
 
     def junction(self, el: Element) -> None:
         cg = self.cg
@@ -794,31 +822,32 @@ class _Builder:
                 break
         if strong is None:
             raise EquationError(f"internal error: junction '{el.name}' has no strong bond")
-        sign = {b: (1 if b.points_into(el) else -1) for b in bonds}
-        common = "effort" if zero else "flow"
-        summed = "flow" if zero else "effort"
+        common = "efforts" if zero else "flows"
+        summed = "flows" if zero else "efforts"
+        shared = list(getattr(strong, common))
+        terms: list = [[] for _ in range(el.dim)]
         for b in bonds:
             if b is not strong:
-                self.add_vec(getattr(b, common), getattr(strong, common), el.name)
-        total = sp.zeros(el.dim, 1)
-        for b in bonds:
-            if b is not strong:
-                total += sign[b] * getattr(b, summed)
-        self.add_vec(getattr(strong, summed), -sign[strong] * total, el.name)
+                self.add_vec(list(getattr(b, common)), shared, el.name)
+                sign = 1 if b.points_into(el) else -1
+                for acc, x in zip(terms, getattr(b, summed)):
+                    acc.append(sign * x)
+        # sum_k sign_k x_k, then times -sign(strong): what the Matrix sum built term by term
+        neg = -1 if strong.points_into(el) else 1
+        self.add_vec(list(getattr(strong, summed)), _times(neg, [sp.Add(*acc) for acc in terms]), el.name)
 
     def virtual(self) -> None:
         order = {el: k for k, el in enumerate(self.model.elements.values())}
         for v in sorted(self.cg.virtual, key=lambda v: order.get(v.junction, 0)):
             b = v.bond
             el = v.element
+            x = self.state_vec(el, None)
             if v.kind == "Sf":
-                x = self.state_vec(el, None)
-                self.add_vec(b.flow, x, el.name)
-                self.add_res(der_vec(x), b.effort, el.name)
+                self.add_vec(list(b.flows), x, el.name)
+                self.add_res([der(s) for s in x], list(b.efforts), el.name)
             else:
-                x = self.state_vec(el, None)
-                self.add_vec(b.effort, x, el.name)
-                self.add_res(der_vec(x), b.flow, el.name)
+                self.add_vec(list(b.efforts), x, el.name)
+                self.add_res([der(s) for s in x], list(b.flows), el.name)
             for s in self.states[-el.dim:]:
                 s.kind = "velocity" if v.kind == "Sf" else "effort"
 
@@ -995,20 +1024,45 @@ def _span_of(model: Model, cg: CausalGraph | None, origin: str):
     return None
 
 
-def der_vec(x: sp.Matrix) -> sp.Matrix:
-    return sp.Matrix([der(s) for s in x])
+def _times(c: int, v: list) -> list:
+    """``c * v`` entry by entry, as a Matrix times a number builds it (``c * x``; 1 leaves ``v``)."""
+    if c == 1:
+        return list(v)
+    return [c * x for x in v]
 
 
-def _mat(v: Any) -> sp.Matrix:
-    if isinstance(v, sp.MatrixBase):
-        return sp.Matrix(v)
-    if isinstance(v, (list, tuple)):
-        return sp.Matrix(v)
-    return sp.Matrix([sp.sympify(v)])
+def _scaled(c: int, M: sp.Matrix) -> sp.Matrix:
+    return M if c == 1 else c * M
 
 
-def _unvec(v: sp.Matrix) -> Any:
-    return v[0, 0] if v.shape == (1, 1) else v
+def _minus(a: list, b: list) -> list:
+    return [x - y for x, y in zip(a, b)]
+
+
+def _matvec(M: sp.Matrix, v: list, transpose: bool = False) -> list:
+    """``M v`` (or ``M^T v``) as a list, the sum of the non-zero products ``M_ij * v_j`` in each row.
+
+    The same expressions as sympy's Matrix product, which adds the products of
+    the non-zero entries with one ``Add``; a 1x1 ``M`` gives ``M_00 * v_0``.
+    """
+    if M.shape == (1, 1):
+        m = M[0, 0]
+        x = v[0]
+        return [m * x] if m != 0 and x != 0 else [sp.S.Zero]
+    rows = M.tolist()
+    if transpose:
+        rows = [list(c) for c in zip(*rows)]
+    if len(rows[0]) != len(v):
+        raise EquationError(f"internal error: a {len(rows)}x{len(rows[0])} matrix times a vector of {len(v)}")
+    out = []
+    for row in rows:
+        out.append(sp.Add(*[m * x for m, x in zip(row, v) if m != 0 and x != 0]))
+    return out
+
+
+def _unvec(v: list) -> Any:
+    """The argument of a constitutive law: the scalar of a one-dimensional bond, else a column Matrix."""
+    return v[0] if len(v) == 1 else sp.Matrix(v)
 
 
 # ================================================================ sorting

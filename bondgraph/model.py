@@ -164,17 +164,36 @@ class Bond:
     #: (preferred) set the effort on this bond.
     effort_from: Element | None = None
     fixed: bool = False
-    effort: sp.Matrix = field(init=False)
-    flow: sp.Matrix = field(init=False)
+    #: the effort and flow symbols, one per component (``name.e`` / ``name.e[k]``).
+    #: The equation builder works on these; :attr:`effort` and :attr:`flow` are the
+    #: same symbols as column matrices, built on first use (a sympy Matrix costs
+    #: about 25 us to create, more than the rest of a scalar bond).
+    efforts: tuple = field(init=False, repr=False)
+    flows: tuple = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         n = self.dim
         if n == 1:
-            self.effort = sp.Matrix([sp.Symbol(f"{self.name}.e", real=True)])
-            self.flow = sp.Matrix([sp.Symbol(f"{self.name}.f", real=True)])
+            self.efforts = (sp.Symbol(f"{self.name}.e", real=True),)
+            self.flows = (sp.Symbol(f"{self.name}.f", real=True),)
         else:
-            self.effort = sp.Matrix([sp.Symbol(f"{self.name}.e[{k}]", real=True) for k in range(n)])
-            self.flow = sp.Matrix([sp.Symbol(f"{self.name}.f[{k}]", real=True) for k in range(n)])
+            self.efforts = tuple(sp.Symbol(f"{self.name}.e[{k}]", real=True) for k in range(n))
+            self.flows = tuple(sp.Symbol(f"{self.name}.f[{k}]", real=True) for k in range(n))
+        self._effort = self._flow = None
+
+    @property
+    def effort(self) -> sp.Matrix:
+        """The efforts as an ``(n, 1)`` Matrix (always the same object)."""
+        if self._effort is None:
+            self._effort = sp.Matrix(self.efforts)
+        return self._effort
+
+    @property
+    def flow(self) -> sp.Matrix:
+        """The flows as an ``(n, 1)`` Matrix (always the same object)."""
+        if self._flow is None:
+            self._flow = sp.Matrix(self.flows)
+        return self._flow
 
     def other(self, element: Element) -> Element:
         return self.head.element if self.tail.element is element else self.tail.element
@@ -420,15 +439,16 @@ class Model:
     # ----------------------------------------------------------------- signals
     def effort(self, x: Element | Bond) -> sp.Matrix | sp.Expr:
         """Effort sensor: the effort of a bond, of a one-port, or a 0-junction's common effort."""
-        return _scalar(self._sensed(x, "effort"))
+        return self._sensed(x, "effort")
 
     def flow(self, x: Element | Bond) -> sp.Matrix | sp.Expr:
         """Flow sensor: the flow of a bond, of a one-port, or a 1-junction's common flow."""
-        return _scalar(self._sensed(x, "flow"))
+        return self._sensed(x, "flow")
 
-    def _sensed(self, x: Element | Bond, what: str) -> sp.Matrix:
+    def _sensed(self, x: Element | Bond, what: str) -> sp.Matrix | sp.Expr:
+        """The sensed symbol of a scalar bond, or the column Matrix of a vector bond."""
         if isinstance(x, Bond):
-            return getattr(x, what)
+            return _sensed_of(x, what)
         if not isinstance(x, Element):
             raise ElaborationError(f"cannot sense the {what} of {x!r}")
         bonds = x.bonds
@@ -439,7 +459,7 @@ class Model:
                 f"a {x.kind}-junction has no common {what}; sense it on one of its bonds", span=x.span)
         if x.kind in TWO_PORTS:
             raise ElaborationError(f"sense a two-port's {what} on one of its bonds", span=x.span)
-        return getattr(bonds[0], what)
+        return _sensed_of(bonds[0], what)
 
     def state(self, element: Element) -> sp.Matrix | sp.Expr:
         """The state (q of a C, p of an I) of a storage element, as a signal."""
@@ -549,5 +569,8 @@ def _field(value: Any, dim: int) -> sp.Matrix | None:
     return m
 
 
-def _scalar(m: sp.Matrix) -> sp.Matrix | sp.Expr:
-    return m[0, 0] if m.shape == (1, 1) else m
+def _sensed_of(b: Bond, what: str) -> sp.Matrix | sp.Expr:
+    syms = b.efforts if what == "effort" else b.flows
+    return syms[0] if len(syms) == 1 else getattr(b, what)
+
+
