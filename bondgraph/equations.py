@@ -26,7 +26,6 @@ one expression, only small local derivatives are taken.
 """
 from __future__ import annotations
 
-import gc
 import math
 from dataclasses import dataclass, field
 from typing import Any, Iterable
@@ -36,7 +35,7 @@ import sympy as sp
 
 from .causality import CausalGraph, assign_causality
 from .errors import BondGraphError, EquationError
-from .model import Bond, Element, Model, t as TIME
+from .model import Bond, Element, Model, paused_gc, t as TIME
 
 __all__ = [
     "Equation",
@@ -1170,14 +1169,8 @@ def derive_equations(cg: CausalGraph) -> EquationSystem:
     # repeated traversals of them cost ~25 % of the time on a 64-link chain
     # (docs/benchmarks.md) and reclaim nothing.  Reference counting still frees
     # everything; collection resumes (if it was on) when the derivation ends.
-    paused = gc.isenabled()
-    if paused:
-        gc.disable()
-    try:
+    with paused_gc():
         return _Builder(cg).build()
-    finally:
-        if paused:
-            gc.enable()
 
 
 def compile_model(model: Model) -> EquationSystem:

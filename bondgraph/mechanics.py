@@ -27,7 +27,7 @@ from typing import Any, Sequence
 import sympy as sp
 
 from .errors import Diagnostic, ElaborationError
-from .model import Element, Model
+from .model import Element, Model, paused_gc
 
 __all__ = ["cross", "rot_x", "rot_y", "rot_z", "mdh_rotation", "mdh_origin", "LinkPorts",
            "add_ejs_t", "add_ejs_f", "add_base", "add_link", "add_free_end", "add_serial_chain"]
@@ -190,6 +190,7 @@ def add_free_end(m: Model, name: str, ports: LinkPorts) -> None:
     m.bond(ports.velocity, m.Se(f"{name}.Fv", sp.zeros(3, 1), dim=3, domain="trans3"))
 
 
+@paused_gc()  # a 64-link chain allocates ~10^6 sympy objects: see bondgraph.model.paused_gc
 def add_serial_chain(m: Model, chain: dict, *, prefix: str = "link", torques: Sequence | None = None,
                      velocities: Sequence | None = None, base: LinkPorts | None = None,
                      outputs: bool = True, free_end: bool = True) -> list[tuple]:

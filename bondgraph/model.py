@@ -19,6 +19,8 @@ Conventions
 """
 from __future__ import annotations
 
+import contextlib
+import gc
 import re
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
@@ -38,7 +40,32 @@ __all__ = [
     "Output",
     "ELEMENT_KINDS",
     "t",
+    "paused_gc",
 ]
+
+@contextlib.contextmanager
+def paused_gc():
+    """Pause Python's cyclic garbage collector for a model build or a derivation.
+
+    Building a model and deriving its equations allocate hundreds of thousands
+    of small sympy objects that stay alive until the stage ends; the
+    collector's repeated traversals of them cost 10-25 % of the time and grow
+    faster than the model, and they reclaim nothing (reference counting still
+    frees everything).  Collection resumes, if it was on, when the block ends,
+    also when it raises.  Also a decorator (``@paused_gc()``); nesting is free::
+
+        with paused_gc():
+            m = build_my_big_model()
+    """
+    was_on = gc.isenabled()
+    if was_on:
+        gc.disable()
+    try:
+        yield
+    finally:
+        if was_on:
+            gc.enable()
+
 
 #: The time symbol shared by every model.
 t = sp.Symbol("t", real=True)

@@ -30,7 +30,7 @@ from typing import Any, Callable
 import sympy as sp
 
 from ..errors import BgSyntaxError, BondGraphError, Diagnostic, ElaborationError, SourceSpan
-from ..model import Model, t as TIME
+from ..model import Model, paused_gc, t as TIME
 from . import ast
 from .parser import parse
 from .search_path import find_file, search_path
@@ -2084,6 +2084,7 @@ def _choose_top(ctx: FileCtx, top: str | None, elab: Elaborator) -> ast.Componen
     return None
 
 
+@paused_gc()  # see bondgraph.model.paused_gc: the collector's traversals make elaboration superlinear
 def elaborate(text: str, filename: str, path: Path | None = None, *, params: dict | None = None,
               initial: dict | None = None, top: str | None = None, data: dict | None = None) -> Model:
     """Elaborate source text (of the file at ``path``, if any) into a :class:`Model`.
