@@ -862,6 +862,7 @@ class _Builder:
         done: set = set()
         stack = [s for s, _ in self.need_dot]
         origin_of = {s: o for s, o in self.need_dot}
+        derived: dict = {}  # derived input -> the input it is the derivative of
         while stack:
             v = stack.pop()
             if v in done:
@@ -871,8 +872,9 @@ class _Builder:
             if eq is None:
                 raise EquationError(f"internal error: no equation for '{v}'")
             where = origin_of.get(v, eq.origin)
-            derived = {d: b for b, d in self.derived.items()}
-            twice = [derived[a] for a in eq.expr.free_symbols if a in derived]
+            expr = eq.expr
+            free = expr.free_symbols  # a full traversal of expr: computed once per equation
+            twice = [derived[a] for a in free if a in derived]
             if twice:
                 raise EquationError(
                     f"derivative causality at '{where}' needs the second time derivative of input "
@@ -880,16 +882,17 @@ class _Builder:
                     "add compliance or damping to decouple it", span=_span_of(self.model, self.cg, where),
                     path=where)
             if v in ders or v.name.startswith(("der(", "dot(")) or any(
-                    a.name.startswith(("der(", "dot(")) for a in eq.expr.free_symbols):
+                    a.name.startswith(("der(", "dot(")) for a in free):
                 err = EquationError(
                     f"derivative causality at '{where}' needs a second derivative "
                     f"of a state (higher-index model); add compliance or damping to decouple it",
                     span=_span_of(self.model, self.cg, where), path=where)
                 err.higher_index = True
                 raise err
-            expr = eq.expr
-            total = sp.diff(expr, TIME) if expr.has(TIME) else sp.Integer(0)
-            for a in expr.free_symbols:
+            # d/dt expr = the explicit time derivative + sum over symbols a of (d expr/d a) * da/dt,
+            # added with one Add (the same expression as adding the terms one by one)
+            terms = [sp.diff(expr, TIME)] if TIME in free else []
+            for a in free:
                 if a is TIME or a in params:
                     continue
                 d = _partial(expr, a)
@@ -903,6 +906,7 @@ class _Builder:
                     if da is None:
                         da = self.derived[a] = sp.Symbol(f"der({inputs[a]})", real=True)
                         self.derived_origin[da] = where
+                        derived[da] = a
                 elif a in self.owner:
                     da = dot(a)
                     if a not in done:
@@ -911,7 +915,8 @@ class _Builder:
                 else:
                     raise EquationError(f"'{a}' in the equation of '{v}' is not defined", span=eq.span,
                                         path=eq.origin)
-                total = total + d * da
+                terms.append(d * da)
+            total = sp.Add(*terms) if terms else sp.Integer(0)
             if eq.kind == "assign":
                 self.add(dot(v), total, "assign", eq.origin)
             else:
