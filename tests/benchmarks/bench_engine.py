@@ -1,6 +1,7 @@
 """Engine benchmarks: prints tables; record the figures in docs/benchmarks.md.
 
 Run:  python tests/benchmarks/bench_engine.py [--quick]
+      python tests/benchmarks/bench_engine.py --derivation [--against OTHER_CHECKOUT] [--repeat K]
 
 * RC ladder of n sections: time to equations (causality + equations) and a
   10 s simulation; growth exponent fitted on log-log.
@@ -8,6 +9,18 @@ Run:  python tests/benchmarks/bench_engine.py [--quick]
   J=0.01, b=0.1): a warm 10 s simulation; the thesis motor separately.
 * Serial chain of N 3D rigid links: time to equations and the cost of one
   right-hand-side evaluation per backend.
+
+``--derivation`` (issue 9) measures only the time to equations, each case in
+its own child process: CPU time (``time.process_time``) of building the model
+with the Python API, and of ``assign_causality`` + ``derive_equations``, after
+a warm-up on small models (lazy imports) and with the sympy cache cleared.
+Cases: RC ladders n = 100, 1000, 3000, the identical-link chains of
+``bench_scale.py`` N = 16, 32, 64 and ``robots/hand.bg`` (loaded, so its
+"build" is the elaboration).  ``--against DIR`` runs every case with the
+``bondgraph`` of another checkout too (e.g. the commit before a change,
+``git worktree add`` or ``git archive``), alternating the two K times
+(``--repeat``, default 2) so that both see the same load; the best of the K
+is printed.
 
 These are measurements, not tests: the machines are shared and noisy, so
 compare ratios taken in one run.
@@ -22,7 +35,9 @@ from pathlib import Path
 
 import numpy as np
 
-if __name__ == "__main__":  # run as a script from a checkout; imported by tests, the installed package
+if __name__ == "__main__" and "--derivation-child" not in sys.argv:
+    # run as a script from a checkout; imported by tests, the installed package.  A derivation
+    # child takes bondgraph from its PYTHONPATH (this checkout or the one it is compared with).
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
 
 from bondgraph.causality import assign_causality  # noqa: E402
@@ -124,10 +139,90 @@ def backends():
     return out
 
 
+DERIVATION_CASES = [("ladder", 100), ("ladder", 1000), ("ladder", 3000),
+                    ("chain", 16), ("chain", 32), ("chain", 64), ("hand", 16)]
+
+
+def derivation_child(kind: str, n: int) -> None:
+    """One time-to-equations case in this (fresh) process; prints a JSON line."""
+    import gc
+    import json
+
+    import bondgraph  # noqa: F401  (sizes the sympy cache before sympy loads)
+    from sympy.core.cache import clear_cache
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from bench_scale import build_chain
+
+    root = Path(__file__).resolve().parents[2]
+    derive_equations(assign_causality(build_chain(1)))  # warm-up: lazy imports
+    derive_equations(assign_causality(ladder(2)))
+    clear_cache()
+    gc.collect()
+    build = {"ladder": lambda: ladder(n), "chain": lambda: build_chain(n),
+             "hand": lambda: bondgraph.load_model(root / "robots" / "hand.bg")}[kind]
+    c0 = time.process_time()
+    m = build()
+    c1 = time.process_time()
+    system = derive_equations(assign_causality(m))
+    c2 = time.process_time()
+    print(json.dumps({"build": c1 - c0, "equations": c2 - c1, "steps": len(system.program),
+                      "engine": str(Path(sys.modules["bondgraph"].__file__).parents[1])}), flush=True)
+
+
+def derivation(against: str | None, repeat: int) -> None:
+    import json
+    import os
+    import subprocess
+
+    here = str(Path(__file__).resolve().parents[2])
+    trees = [("this", here)] + ([("other", str(Path(against).resolve()))] if against else [])
+    print(f"# time to equations, CPU [s], best of {repeat}; engines: "
+          + ", ".join(f"{k} = {v}" for k, v in trees))
+    try:
+        print(f"# load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f}")
+    except OSError:
+        pass
+    head = f"{'model':>12} {'steps':>6} " + " ".join(
+        f"{k + ' build':>12} {k + ' eqs':>10} {k + ' total':>12}" for k, _ in trees)
+    print(head)
+    for kind, n in DERIVATION_CASES:
+        best = {k: None for k, _ in trees}
+        for _ in range(repeat):
+            for k, tree in trees:
+                env = dict(os.environ, PYTHONPATH=tree)
+                out = subprocess.run([sys.executable, __file__, "--derivation-child", kind, str(n)],
+                                     env=env, capture_output=True, text=True, cwd=tree)
+                if out.returncode:
+                    raise SystemExit(f"{kind} {n} with {tree} failed:\n{out.stderr}")
+                r = json.loads(out.stdout.strip().splitlines()[-1])
+                if not r["engine"].startswith(tree):
+                    raise SystemExit(f"the child imported bondgraph from {r['engine']}, not {tree}")
+                r["total"] = r["build"] + r["equations"]
+                if best[k] is None or r["total"] < best[k]["total"]:
+                    best[k] = r
+        name = f"{kind} {n}" if kind != "hand" else "hand.bg"
+        print(f"{name:>12} {best['this']['steps']:>6} " + " ".join(
+            f"{best[k]['build']:>12.3f} {best[k]['equations']:>10.3f} {best[k]['total']:>12.3f}" for k, _ in trees),
+            flush=True)
+    try:
+        print(f"# load average {os.getloadavg()[0]:.2f} {os.getloadavg()[1]:.2f} {os.getloadavg()[2]:.2f}")
+    except OSError:
+        pass
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smaller sizes")
+    ap.add_argument("--derivation", action="store_true", help="only the time to equations (issue 9)")
+    ap.add_argument("--against", metavar="DIR", help="with --derivation: also time the engine of checkout DIR")
+    ap.add_argument("--repeat", type=int, default=2, help="with --derivation: runs per case and engine")
+    ap.add_argument("--derivation-child", nargs=2, metavar=("KIND", "N"), help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.derivation_child:
+        return derivation_child(args.derivation_child[0], int(args.derivation_child[1]))
+    if args.derivation:
+        return derivation(args.against, args.repeat)
     print(f"# machine: {platform.machine()} {platform.processor() or ''} python {platform.python_version()}, "
           f"{time.strftime('%Y-%m-%d')}")
 
