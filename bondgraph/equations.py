@@ -824,16 +824,17 @@ class _Builder:
         common = "efforts" if zero else "flows"
         summed = "flows" if zero else "efforts"
         shared = list(getattr(strong, common))
+        # the strong bond's variable is -sign(strong) * sum_k sign_k x_k; the sign is taken into
+        # each term, which gives the same Add as multiplying the sum (sympy distributes -1 over it)
+        neg = -1 if strong.points_into(el) else 1
         terms: list = [[] for _ in range(el.dim)]
         for b in bonds:
             if b is not strong:
                 self.add_vec(list(getattr(b, common)), shared, el.name)
-                sign = 1 if b.points_into(el) else -1
+                sign = neg if b.points_into(el) else -neg
                 for acc, x in zip(terms, getattr(b, summed)):
                     acc.append(sign * x)
-        # sum_k sign_k x_k, then times -sign(strong): what the Matrix sum built term by term
-        neg = -1 if strong.points_into(el) else 1
-        self.add_vec(list(getattr(strong, summed)), _times(neg, [sp.Add(*acc) for acc in terms]), el.name)
+        self.add_vec(list(getattr(strong, summed)), [sp.Add(*acc) for acc in terms], el.name)
 
     def virtual(self) -> None:
         order = {el: k for k, el in enumerate(self.model.elements.values())}
