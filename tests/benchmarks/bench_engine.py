@@ -2,6 +2,7 @@
 
 Run:  python tests/benchmarks/bench_engine.py [--quick]
       python tests/benchmarks/bench_engine.py --derivation [--against OTHER_CHECKOUT] [--repeat K]
+      python tests/benchmarks/bench_engine.py --same-as OTHER_CHECKOUT
 
 * RC ladder of n sections: time to equations (causality + equations) and a
   10 s simulation; growth exponent fitted on log-log.
@@ -22,6 +23,13 @@ Cases: RC ladders n = 100, 1000, 3000, the identical-link chains of
 (``--repeat``, default 2) so that both see the same load; the best of the K
 is printed.
 
+``--same-as DIR`` checks that a change to the engine kept the derived
+equations: it derives every ``.bg`` model under ``robots/``, ``library/``,
+``tests/bg/`` and ``tests/cli_models/`` and a few built in Python with both
+engines (same ``PYTHONHASHSEED``, so that set orders agree) and compares the
+equations, the sorted programs (blocks, tears, partials), the states, inputs
+and outputs, and the error messages, by ``srepr``.
+
 These are measurements, not tests: the machines are shared and noisy, so
 compare ratios taken in one run.
 """
@@ -35,7 +43,7 @@ from pathlib import Path
 
 import numpy as np
 
-if __name__ == "__main__" and "--derivation-child" not in sys.argv:
+if __name__ == "__main__" and not {"--derivation-child", "--same-child"} & set(sys.argv):
     # run as a script from a checkout; imported by tests, the installed package.  A derivation
     # child takes bondgraph from its PYTHONPATH (this checkout or the one it is compared with).
     sys.path.insert(0, str(Path(__file__).resolve().parents[2]))
@@ -211,14 +219,106 @@ def derivation(against: str | None, repeat: int) -> None:
         pass
 
 
+def _same_models() -> dict:
+    import glob
+
+    root = Path(__file__).resolve().parents[2]
+    sys.path.insert(0, str(root / "tests"))
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    import bondgraph
+    import test_engine as te
+    from bench_scale import build_chain
+
+    models = {}
+    for pattern in ("robots/*.bg", "library/*.bg", "tests/bg/*.bg", "tests/bg/roundtrip/*.bg", "tests/cli_models/*.bg"):
+        for f in sorted(glob.glob(str(root / pattern))):
+            models[str(Path(f).relative_to(root))] = lambda f=f: bondgraph.load_model(f)
+    models.update({
+        "rlc": te.rlc_model, "thesis dc motor": te.dc_motor_model, "simple dc motor": simple_motor,
+        "wheatstone": lambda: te.wheatstone([1, 2, 3, 4, 5]),
+        "wheatstone nonlinear": lambda: te.wheatstone([1, 2, 3, 4, 5], law5=lambda f: f + f ** 3),
+        "ladder 50": lambda: ladder(50), "random chain 4": lambda: chain(4), "identical chain 3": lambda: build_chain(3),
+    })
+    return models
+
+
+def same_child(out: str) -> None:
+    """Derive the models of ``_same_models`` with the engine on PYTHONPATH; pickle their srepr."""
+    import pickle
+
+    import sympy as sp
+
+    from bondgraph.equations import Assign
+
+    r = sp.srepr
+    res = {}
+    for name, fn in _same_models().items():
+        try:
+            s = compile_model(fn())
+        except Exception as e:  # an error is part of what must not change
+            res[name] = ("error", type(e).__name__, str(e))
+            continue
+        prog = []
+        for st in s.program:
+            if isinstance(st, Assign):
+                prog.append(("A", r(st.symbol), r(st.expr), st.origin))
+            else:
+                prog.append(("B", [r(x) for x in st.tears], [(r(a.symbol), r(a.expr)) for a in st.inner],
+                             [r(x) for x in st.residuals],
+                             [[(r(a), r(d)) for a, d in p] for p in st.partials + st.res_partials], st.linear))
+        res[name] = ("ok", prog, [(r(e.owner), r(e.expr), e.kind, e.origin) for e in s.equations],
+                     [(x.name, r(sp.sympify(x.initial)), x.kind, x.element, x.unit) for x in s.states],
+                     [(i[0], i[2], i[3]) for i in s.inputs], [(o[0], r(o[1])) for o in s.outputs], s.notes)
+    with open(out, "wb") as fh:
+        pickle.dump({"engine": str(Path(sys.modules["bondgraph"].__file__).parents[1]), "models": res}, fh)
+
+
+def same_as(other: str) -> int:
+    import os
+    import pickle
+    import subprocess
+    import tempfile
+
+    here = str(Path(__file__).resolve().parents[2])
+    got = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for k, tree in enumerate((here, str(Path(other).resolve()))):
+            out = os.path.join(tmp, f"{k}.pkl")
+            env = dict(os.environ, PYTHONPATH=tree, PYTHONHASHSEED="0")
+            p = subprocess.run([sys.executable, __file__, "--same-child", out], env=env, cwd=here,
+                               capture_output=True, text=True)
+            if p.returncode:
+                raise SystemExit(f"deriving with {tree} failed:\n{p.stderr}")
+            with open(out, "rb") as fh:
+                d = pickle.load(fh)
+            if not d["engine"].startswith(tree):
+                raise SystemExit(f"the child imported bondgraph from {d['engine']}, not {tree}")
+            got.append(d["models"])
+    bad = 0
+    for name in got[0]:
+        a, b = got[0][name], got[1].get(name)
+        same = a == b
+        bad += not same
+        what = "derives" if a[0] == "ok" else "error"
+        print(f"{'same' if same else 'DIFFERENT':>9}  {name} ({what})")
+    print(f"{len(got[0]) - bad} of {len(got[0])} models derive the same equations and programs")
+    return 1 if bad else 0
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="smaller sizes")
     ap.add_argument("--derivation", action="store_true", help="only the time to equations (issue 9)")
     ap.add_argument("--against", metavar="DIR", help="with --derivation: also time the engine of checkout DIR")
     ap.add_argument("--repeat", type=int, default=2, help="with --derivation: runs per case and engine")
+    ap.add_argument("--same-as", metavar="DIR", help="compare the derived equations with those of checkout DIR")
     ap.add_argument("--derivation-child", nargs=2, metavar=("KIND", "N"), help=argparse.SUPPRESS)
+    ap.add_argument("--same-child", metavar="OUT", help=argparse.SUPPRESS)
     args = ap.parse_args()
+    if args.same_child:
+        return same_child(args.same_child)
+    if args.same_as:
+        raise SystemExit(same_as(args.same_as))
     if args.derivation_child:
         return derivation_child(args.derivation_child[0], int(args.derivation_child[1]))
     if args.derivation:
