@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import gc
 import sys
+import zlib
 from pathlib import Path
 
 import numpy as np
@@ -196,6 +197,14 @@ def _check(what: str, lhs, rhs, terms, tol: float) -> float:
     return err
 
 
+def _neighbours(pt: Point, b, el, what: str) -> list:
+    """The ``what`` (efforts or flows) of the bonds of the junction at the other end of ``b``."""
+    other = b.other(el)
+    if other.kind not in ("0", "1"):
+        return []
+    return [pt.vec(getattr(jb, what)) for jb in other.bonds]
+
+
 def check_laws(system, pt: Point) -> int:
     """Check every element, junction, definition, integrator and output law; returns the count."""
     cg = system.causal_graph
@@ -267,7 +276,8 @@ def check_laws(system, pt: Point) -> int:
             if states:  # integral causality
                 q = pt.vec([s.symbol for s in states])
                 dq = pt.vec([s.derivative for s in states])
-                _check(f"{el.name}: dx/dt", dq, drive, [dq, drive], tol)
+                # dx/dt is the junction's sum of efforts (flows): relative to its terms
+                _check(f"{el.name}: dx/dt", dq, drive, [dq, drive] + _neighbours(pt, b, el, "efforts" if k == "I" else "flows"), tol)
                 if el.value is not None:
                     V = pt.num(el.value)
                     _check(f"{el.name}: value x co-energy = state", V @ across, q, [np.abs(V) @ np.abs(across), q], tol)
@@ -281,7 +291,7 @@ def check_laws(system, pt: Point) -> int:
                 d_across = dvar if k == "C" else sig * dvar
                 V = pt.num(el.value)
                 _check(f"{el.name}: derivative causality", drive, V @ d_across,
-                       [drive, np.abs(V) @ np.abs(dvar)], tol)
+                       [drive, np.abs(V) @ np.abs(dvar)] + _neighbours(pt, b, el, "efforts" if k == "I" else "flows"), tol)
         n += 1
     for name, (syms, exprs, _span) in m.definitions.items():
         for sym, ex in zip(syms, exprs):
@@ -326,7 +336,7 @@ def check_dots(system, pt: Point, h: float = 1e-5, tol: float = 1e-6) -> int:
 
 def _run(name: str, build) -> None:
     system = compile_model(build())
-    rng = np.random.default_rng(abs(hash(name)) % 2**32)
+    rng = np.random.default_rng(zlib.crc32(name.encode()))  # the same points in every run
     model = generate_python(system)
     count = 0
     for _ in range(2):
