@@ -19,6 +19,8 @@ Conventions
 """
 from __future__ import annotations
 
+import contextlib
+import gc
 import re
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
@@ -38,7 +40,32 @@ __all__ = [
     "Output",
     "ELEMENT_KINDS",
     "t",
+    "paused_gc",
 ]
+
+@contextlib.contextmanager
+def paused_gc():
+    """Pause Python's cyclic garbage collector for a model build or a derivation.
+
+    Building a model and deriving its equations allocate hundreds of thousands
+    of small sympy objects that stay alive until the stage ends; the
+    collector's repeated traversals of them cost 10-25 % of the time and grow
+    faster than the model, and they reclaim nothing (reference counting still
+    frees everything).  Collection resumes, if it was on, when the block ends,
+    also when it raises.  Also a decorator (``@paused_gc()``); nesting is free::
+
+        with paused_gc():
+            m = build_my_big_model()
+    """
+    was_on = gc.isenabled()
+    if was_on:
+        gc.disable()
+    try:
+        yield
+    finally:
+        if was_on:
+            gc.enable()
+
 
 #: The time symbol shared by every model.
 t = sp.Symbol("t", real=True)
@@ -85,7 +112,7 @@ def _as_matrix(value: Any) -> sp.Matrix:
     if isinstance(value, (list, tuple)):
         m = sp.Matrix(_expression(value))
         return m
-    return sp.Matrix([[_expression(value)]])
+    return sp.Matrix(1, 1, [_expression(value)])  # a third cheaper than Matrix([[v]])
 
 
 @dataclass(eq=False)
@@ -164,17 +191,36 @@ class Bond:
     #: (preferred) set the effort on this bond.
     effort_from: Element | None = None
     fixed: bool = False
-    effort: sp.Matrix = field(init=False)
-    flow: sp.Matrix = field(init=False)
+    #: the effort and flow symbols, one per component (``name.e`` / ``name.e[k]``).
+    #: The equation builder works on these; :attr:`effort` and :attr:`flow` are the
+    #: same symbols as column matrices, built on first use (a sympy Matrix costs
+    #: about 25 us to create, more than the rest of a scalar bond).
+    efforts: tuple = field(init=False, repr=False)
+    flows: tuple = field(init=False, repr=False)
 
     def __post_init__(self) -> None:
         n = self.dim
         if n == 1:
-            self.effort = sp.Matrix([sp.Symbol(f"{self.name}.e", real=True)])
-            self.flow = sp.Matrix([sp.Symbol(f"{self.name}.f", real=True)])
+            self.efforts = (sp.Symbol(f"{self.name}.e", real=True),)
+            self.flows = (sp.Symbol(f"{self.name}.f", real=True),)
         else:
-            self.effort = sp.Matrix([sp.Symbol(f"{self.name}.e[{k}]", real=True) for k in range(n)])
-            self.flow = sp.Matrix([sp.Symbol(f"{self.name}.f[{k}]", real=True) for k in range(n)])
+            self.efforts = tuple(sp.Symbol(f"{self.name}.e[{k}]", real=True) for k in range(n))
+            self.flows = tuple(sp.Symbol(f"{self.name}.f[{k}]", real=True) for k in range(n))
+        self._effort = self._flow = None
+
+    @property
+    def effort(self) -> sp.Matrix:
+        """The efforts as an ``(n, 1)`` Matrix (always the same object)."""
+        if self._effort is None:
+            self._effort = sp.Matrix(self.efforts)
+        return self._effort
+
+    @property
+    def flow(self) -> sp.Matrix:
+        """The flows as an ``(n, 1)`` Matrix (always the same object)."""
+        if self._flow is None:
+            self._flow = sp.Matrix(self.flows)
+        return self._flow
 
     def other(self, element: Element) -> Element:
         return self.head.element if self.tail.element is element else self.tail.element
@@ -420,15 +466,16 @@ class Model:
     # ----------------------------------------------------------------- signals
     def effort(self, x: Element | Bond) -> sp.Matrix | sp.Expr:
         """Effort sensor: the effort of a bond, of a one-port, or a 0-junction's common effort."""
-        return _scalar(self._sensed(x, "effort"))
+        return self._sensed(x, "effort")
 
     def flow(self, x: Element | Bond) -> sp.Matrix | sp.Expr:
         """Flow sensor: the flow of a bond, of a one-port, or a 1-junction's common flow."""
-        return _scalar(self._sensed(x, "flow"))
+        return self._sensed(x, "flow")
 
-    def _sensed(self, x: Element | Bond, what: str) -> sp.Matrix:
+    def _sensed(self, x: Element | Bond, what: str) -> sp.Matrix | sp.Expr:
+        """The sensed symbol of a scalar bond, or the column Matrix of a vector bond."""
         if isinstance(x, Bond):
-            return getattr(x, what)
+            return _sensed_of(x, what)
         if not isinstance(x, Element):
             raise ElaborationError(f"cannot sense the {what} of {x!r}")
         bonds = x.bonds
@@ -439,7 +486,7 @@ class Model:
                 f"a {x.kind}-junction has no common {what}; sense it on one of its bonds", span=x.span)
         if x.kind in TWO_PORTS:
             raise ElaborationError(f"sense a two-port's {what} on one of its bonds", span=x.span)
-        return getattr(bonds[0], what)
+        return _sensed_of(bonds[0], what)
 
     def state(self, element: Element) -> sp.Matrix | sp.Expr:
         """The state (q of a C, p of an I) of a storage element, as a signal."""
@@ -549,5 +596,8 @@ def _field(value: Any, dim: int) -> sp.Matrix | None:
     return m
 
 
-def _scalar(m: sp.Matrix) -> sp.Matrix | sp.Expr:
-    return m[0, 0] if m.shape == (1, 1) else m
+def _sensed_of(b: Bond, what: str) -> sp.Matrix | sp.Expr:
+    syms = b.efforts if what == "effort" else b.flows
+    return syms[0] if len(syms) == 1 else getattr(b, what)
+
+
