@@ -68,13 +68,18 @@ CC = "gcc"
 BIG_PROGRAM = 5000
 #: Blocks up to this size keep their matrices on the stack; bigger ones use ``work``.
 STACK_BLOCK = 32
-#: Functions with more program steps than this are split into chunk functions
-#: of about CHUNK_LINES lines that keep the program variables in ``work``.
-#: Off by default (None): measured on the RC ladder, the memory traffic makes
-#: gcc slower (dead-store and alias passes), not faster, than one function
-#: that stores each result as soon as it is known.
-CHUNK_STEPS: int | None = None
+#: Functions whose program is estimated above CHUNK_STEPS statements are split
+#: into chunk functions of at most about CHUNK_LINES lines each (see
+#: :func:`_split_function`): each chunk keeps its temporaries in C locals, and
+#: only the values a later chunk reads go through ``work``.  The chunk
+#: functions are grouped into translation units of about UNIT_LINES lines,
+#: compiled in parallel (``$BONDGRAPH_C_JOBS`` processes, default: the number
+#: of CPUs) and linked into one library.  ``$BONDGRAPH_C_CHUNK=L`` sets both
+#: CHUNK_STEPS and CHUNK_LINES to L (tests use a tiny L so that small models
+#: take the split path); ``$BONDGRAPH_C_CHUNK=0`` turns splitting off.
+CHUNK_STEPS: int | None = 3000
 CHUNK_LINES = 400
+UNIT_LINES = 8000
 
 # reason codes written to work[1]
 _SINGULAR, _NAN_MATRIX, _NO_CONVERGENCE, _NAN_DERIVATIVE, _NAN_JACOBIAN, _NL_FAILED = 1, 2, 3, 4, 5, 6
@@ -159,9 +164,8 @@ class _CPrinter(C99CodePrinter):
 class _Namer:
     """Symbols -> C names: t, x[k], u[k], p[k] and locals v0, v1, ..."""
 
-    def __init__(self, layout: Layout, chunked: bool = False):
+    def __init__(self, layout: Layout):
         self.names: dict = {}
-        self.chunked = chunked
         for s, (arr, k) in layout.sources().items():
             self.names[s] = "t" if k is None else f"{arr}[{k}]"
         self.count = 0
@@ -169,9 +173,15 @@ class _Namer:
 
     def new(self, sym: sp.Symbol) -> str:
         if sym not in self.names:
-            self.names[sym] = f"V[{self.count}]" if self.chunked else f"v{self.count}"
+            self.names[sym] = f"v{self.count}"
             self.count += 1
         return self.names[sym]
+
+    def fresh(self, sym: sp.Symbol) -> str:
+        """A new local for ``sym`` even if it has one (a block's second pass)."""
+        self.names[sym] = name = f"v{self.count}"
+        self.count += 1
+        return name
 
     def expr(self, e) -> str:
         try:
@@ -219,11 +229,13 @@ def _comment(text: str, limit: int = 200) -> str:
 class _Emitter:
     """Writes program steps as C statements."""
 
-    def __init__(self, system: EquationSystem, nm: _Namer, lines: list):
+    def __init__(self, system: EquationSystem, nm: _Namer, lines: list, chunked: bool = False):
         self.nm = nm
+        # chunked: every entry of `lines` is one item that a chunk boundary
+        # may follow (a statement, or a whole braced block); linear blocks are
+        # written flat, as single assignments at function scope
         self.lines = lines
-        self.chunked = nm.chunked
-        self.chunks: list = []  # finished chunks (chunked mode)
+        self.chunked = chunked
         self.block_id = {id(b): i + 1 for i, b in enumerate(system.blocks)}
         self.warm, self.base = _warm_slots(system)
         self.work = self.base  # doubles of work needed
@@ -240,22 +252,25 @@ class _Emitter:
                 self.lines.append(ind + stmt.format(self.nm.names[s]))
 
     def define(self, lhs: str, rhs: str, ind: str) -> None:
-        self.lines.append(f"{ind}{lhs} = {rhs};" if self.chunked else f"{ind}const double {lhs} = {rhs};")
+        self.lines.append(f"{ind}const double {lhs} = {rhs};")
 
     def declare(self, names: list, ind: str, zero: bool = False) -> None:
-        if self.chunked:
-            if zero:
-                self.lines.extend(f"{ind}{n} = 0.0;" for n in names)
-            return
         init = " = 0.0" if zero else ""
         for k in range(0, len(names), 16):
             self.lines.append(f"{ind}double {', '.join(n + init for n in names[k:k + 16])};")
 
-    def split(self) -> None:
-        """In chunked mode, start a new chunk once the current one is long enough."""
-        if self.chunked and len(self.lines) >= CHUNK_LINES:
-            self.chunks.append(self.lines)
-            self.lines = []
+    def atomic(self, emit, *args) -> None:
+        """Run ``emit(*args)``; in chunked mode its lines become one item (a braced block)."""
+        if not self.chunked:
+            emit(*args)
+            return
+        outer, self.lines = self.lines, []
+        try:
+            emit(*args)
+        finally:
+            item, self.lines = self.lines, outer
+        if item:
+            outer.append("\n".join(item))
 
     def matrices(self, n: int, per: int, ind: str, nl: bool = False) -> list[str]:
         """Declarations of `per` n*n matrices J<k>_ and vectors r_, piv_ (and the Newton memory nlm_)."""
@@ -297,7 +312,10 @@ class _Emitter:
             self.define(lhs, self.nm.expr(st.expr), ind)
             self.flush([st.symbol], ind)
         elif isinstance(st, Block):
-            self.block(st, ind)
+            if self.chunked and st.linear:
+                self.flat_linear_block(st, ind)
+            else:
+                self.atomic(self.block, st, ind)
             self.flush(st.tears + [a.symbol for a in st.inner], ind)
         else:
             raise SimulationError(f"internal error: unknown program step {st!r}")
@@ -354,6 +372,46 @@ class _Emitter:
             L.append(ii + s)
         L.append(f"{ind}}}")
 
+    def flat_linear_block(self, b: Block, ind: str) -> None:
+        """A linear block as single assignments at function scope, for chunked functions.
+
+        The same operations in the same order as :meth:`block`: the inner
+        variables at tears = 0 (a literal zero where the tear variable held
+        0.0), the residuals and the Newton matrix in ``work``, the LU solve,
+        tears ``0.0 - r``, and the inner variables again under new names.
+        Tangent locals get the block number as prefix (``b<id>g<i>_<k>``,
+        ``b<id>pd<k>``) so that blocks do not clash without braces.
+        """
+        nm, L = self.nm, self.lines
+        n = b.size
+        bid = self.block_id[id(b)]
+        jo = self.base
+        ro = jo + n * n
+        self.work = max(self.work, ro + n)
+        L.append(f"{ind}/* block {bid}: linear, {n} tear(s); {_comment(', '.join(b.origins[:6]))} */")
+        for tv in b.tears:
+            nm.names[tv] = "0.0"
+        for a in b.inner:
+            self.define(nm.fresh(a.symbol), nm.expr(a.expr), ind)
+        for i, r in enumerate(b.residuals):
+            L.append(f"{ind}work[{ro + i}] = {nm.expr(r)};")
+        prefix = f"b{bid}"
+
+        def local(text: str) -> str:
+            return _TANGENT_LOCAL.sub(lambda m: prefix + m.group(1), text)
+
+        rows = emit_tangents(b, nm.expr, lambda lhs, rhs: L.append(f"{ind}const double {local(lhs)} = {local(rhs)};"))
+        L.append(f"{ind}for (int i_ = 0; i_ < {n * n}; ++i_) work[{jo} + i_] = 0.0;")
+        for i, row in enumerate(rows):
+            for k, c in row:
+                L.append(f"{ind}work[{jo + i * n + k}] = {local(c)};")
+        L.append(f"{ind}{{ int piv_[{n}]; int rc_ = bg_lu_solve({n}, work + {jo}, work + {ro}, piv_); "
+                 f"if (rc_) BG__FAIL({bid}, rc_ == 2 ? {_NAN_MATRIX} : {_SINGULAR}); }}")
+        for k, tv in enumerate(b.tears):
+            self.define(nm.fresh(tv), f"0.0 - work[{ro + k}]", ind)
+        for a in b.inner:
+            self.define(nm.fresh(a.symbol), nm.expr(a.expr), ind)
+
     def _newton_matrix(self, b: Block, ind: str) -> None:
         """J0_ = d residuals / d tears, by forward-mode tangents (code size ~ structural nonzeros)."""
         L, n = self.lines, b.size
@@ -409,10 +467,16 @@ _HEAD = """\
 #else
 #define BG__NOINLINE
 #endif
+#if defined(__GNUC__) && !defined(_WIN32)
+#define BG__HIDDEN __attribute__((visibility("hidden")))
+#else
+#define BG__HIDDEN
+#endif
 static inline double bg__sign(double a) {{ return a > 0 ? 1.0 : (a < 0 ? -1.0 : 0.0); }}
 static inline double bg__step(double a, double h0) {{ return a > 0 ? 1.0 : (a < 0 ? 0.0 : h0); }}
 #define BG__FAIL(where, why) do {{ work[0] = (where); work[1] = (why); \\
     return (why) == {sing} ? BG_ERR_SINGULAR : BG_ERR_NAN; }} while (0)
+""" + "/* " + "@bg-prelude-end */" + """
 
 const int bg_nx = {nx}, bg_nu = {nu}, bg_ny = {ny}, bg_np = {np};
 const int bg_work_size = {work};
@@ -449,36 +513,126 @@ def _doubles(vals) -> str:
     return ", ".join(vals) if vals else "0.0"
 
 
-def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: int) -> tuple[str, int]:
-    """One contract function (split into chunks for big programs); returns (C text, work needed)."""
-    chunked = CHUNK_STEPS is not None and len(steps) > CHUNK_STEPS
-    nm = _Namer(layout, chunked)
-    em = _Emitter(system, nm, [])
+def _estimate(steps: list) -> int:
+    """About how many C statements ``steps`` print (the size that decides splitting)."""
+    n = 0
+    for st in steps:
+        if isinstance(st, Assign):
+            n += 1
+        elif isinstance(st, Block):
+            n += 2 * len(st.inner) + sum(bin(m).count("1") for m in st.masks.values()) + st.size
+        else:  # BlockSensitivity
+            n += len(st.explicit) + st.block.size * (len(st.columns) + st.block.size)
+    return n
+
+
+def _chunk_setting() -> tuple[int | None, int]:
+    """(threshold, lines per chunk): :data:`CHUNK_STEPS`/:data:`CHUNK_LINES`, or ``$BONDGRAPH_C_CHUNK``."""
+    env = os.environ.get("BONDGRAPH_C_CHUNK", "").strip()
+    if env:
+        try:
+            v = int(env)
+        except ValueError:
+            raise SimulationError(f"BONDGRAPH_C_CHUNK must be a whole number of lines, not {env!r}") from None
+        return (None, CHUNK_LINES) if v <= 0 else (v, v)
+    return CHUNK_STEPS, CHUNK_LINES
+
+
+#: tangent locals of emit_tangents (renamed per block in flat linear blocks)
+_TANGENT_LOCAL = re.compile(r"\b_(g\d+_\d+|pd\d+)\b")
+#: function-scope locals of chunked functions: program variables and flat tangents
+_LOCAL = re.compile(r"\b(?:v\d+|b\d+(?:g\d+_\d+|pd\d+))\b")
+_C_COMMENT = re.compile(r"/\*.*?\*/", re.S)
+
+
+def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: int) -> tuple[list[str], int]:
+    """One contract function, split into chunk functions for big programs.
+
+    Returns (C texts, work needed): the first text is the contract function
+    itself (after the prototypes of its chunks), the others its chunk
+    functions, one text each.
+    """
+    threshold, chunk_lines = _chunk_setting()
+    chunked = threshold is not None and _estimate(steps) > threshold
+    nm = _Namer(layout)
+    em = _Emitter(system, nm, [], chunked)
     head, tail = setup(em)
     for st in steps:
         if isinstance(st, BlockSensitivity):
-            em.sensitivity(st, "    ")
+            em.atomic(em.sensitivity, st, "    ")
         else:
             em.step(st)
-        em.split()
     _check_flushed(em, name)
     sig = _SIG.format(extra="".join(f"double *BG__RESTRICT {o}, " for o in outs))
     prologue = "    (void)t; (void)x; (void)u; (void)p; (void)work;"
     if not chunked:
         body = [f"int {name}{sig}", "{", prologue] + head + em.lines + tail + ["    return BG_OK;", "}"]
-        return "\n".join(body), em.work
-    chunks = em.chunks + ([em.lines] if em.lines else [])
-    csig = sig[:-1] + ", double *BG__RESTRICT V)"
-    args = ", ".join(("t", "x", "u", "p") + outs + ("work", "V"))
-    parts = []
-    for i, lines in enumerate(chunks):
-        parts.append("\n".join([f"static BG__NOINLINE int bg__{name[3:]}_{i}{csig}", "{", prologue + " (void)V;"]
-                               + lines + ["    return BG_OK;", "}"]))
-    main = [f"int {name}{sig}", "{", prologue] + head + [f"    double *V = work + {voff};", "    int rc_;"]
+        return ["\n".join(body)], em.work
+    chunks, used = _split_items(em.lines, chunk_lines)
+    slots, loads, stores = _crossing(chunks, used)
+    csig = sig
+    args = ", ".join(("t", "x", "u", "p") + outs + ("work",))
+    protos, parts = [], []
+    for i, items in enumerate(chunks):
+        fn = f"bg__{name[3:]}_{i}"
+        protos.append(f"BG__HIDDEN int {fn}{csig};")
+        text = [f"BG__HIDDEN int {fn}{csig}", "{", prologue + (" double *V = work + %d; (void)V;" % voff)]
+        text += [f"    const double {v} = V[{slots[v]}];" for v in loads[i]]
+        text += items
+        text += [f"    V[{slots[v]}] = {v};" for v in stores[i]]
+        text += ["    return BG_OK;", "}"]
+        parts.append("\n".join(text))
+    main = protos + [f"int {name}{sig}", "{", prologue] + head + ["    int rc_;"]
     main += [f"    if ((rc_ = bg__{name[3:]}_{i}({args}))) return rc_;" for i in range(len(chunks))]
     main += tail + ["    return BG_OK;", "}"]
-    parts.append("\n".join(main))
-    return "\n\n".join(parts), max(em.work, voff + nm.count)
+    return ["\n".join(main)] + parts, max(em.work, voff + len(slots))
+
+
+def _split_items(items: list[str], chunk_lines: int) -> tuple[list[list[str]], list[set]]:
+    """Consecutive items grouped into chunks of at most ``chunk_lines`` lines (an item is never cut),
+    and the set of locals each chunk mentions."""
+    chunks: list[list[str]] = []
+    cur: list[str] = []
+    count = 0
+    for item in items:
+        k = item.count("\n") + 1
+        if cur and count + k > chunk_lines:
+            chunks.append(cur)
+            cur, count = [], 0
+        cur.append(item)
+        count += k
+    if cur or not chunks:
+        chunks.append(cur)
+    used = [set(_LOCAL.findall(_C_COMMENT.sub("", "\n".join(ch)))) for ch in chunks]
+    return chunks, used
+
+
+def _crossing(chunks: list, used: list[set]) -> tuple[dict, list, list]:
+    """Locals that cross chunks: their slot in ``V``, and per chunk the ones to load and to store.
+
+    A local belongs to the first chunk that mentions it (its declaration; every
+    write to it is in the item that declares it); a later chunk that mentions
+    it loads it from its slot, which the owning chunk fills at its end.
+    """
+    def key(v):
+        return (len(v), v)
+
+    owner: dict = {}
+    for i, names in enumerate(used):
+        for v in names:
+            owner.setdefault(v, i)
+    slots: dict = {}
+    loads: list = []
+    for i, names in enumerate(used):
+        mine = sorted((v for v in names if owner[v] < i), key=key)
+        for v in mine:
+            if v not in slots:
+                slots[v] = len(slots)
+        loads.append(mine)
+    stores = [[] for _ in chunks]
+    for v in sorted(slots, key=key):
+        stores[owner[v]].append(v)
+    return slots, loads, stores
 
 
 def _check_flushed(em: _Emitter, where: str) -> None:
@@ -540,6 +694,44 @@ int bg_derivatives_batch(int n, const double *t, const double *x, const double *
 """
 
 
+_UNIT_MARK = "/* " + "@bg-unit */"
+_PRELUDE_END = "/* " + "@bg-prelude-end */"
+
+
+def _units(chunks: list[str]) -> str:
+    """The chunk functions, grouped into units of about :data:`UNIT_LINES` lines, each after a unit mark.
+
+    As one file the whole source is valid C (the marks are comments);
+    :func:`split_units` cuts it into translation units to compile apart.
+    """
+    if not chunks:
+        return ""
+    total = sum(c.count("\n") + 1 for c in chunks)
+    n_units = max(2, -(-total // UNIT_LINES))
+    per = -(-total // n_units)
+    out, count = [], per  # start a unit at the first chunk
+    for c in chunks:
+        if count >= per:
+            out.append("\n" + _UNIT_MARK + "\n")
+            count = 0
+        out.append(c + "\n\n")
+        count += c.count("\n") + 1
+    return "".join(out)
+
+
+def split_units(source: str) -> list[str]:
+    """``source`` as translation units: the main one, then one per unit mark (each with the prelude).
+
+    A source without unit marks is one unit, itself.
+    """
+    parts = source.split("\n" + _UNIT_MARK + "\n")
+    if len(parts) == 1:
+        return parts
+    cut = parts[0].index(_PRELUDE_END) + len(_PRELUDE_END)
+    prelude = parts[0][:cut] + "\n"
+    return [parts[0]] + [prelude + p for p in parts[1:]]
+
+
 def generate_c(system: EquationSystem, *, model_id: str = "model", jacobian: bool = True) -> str:
     """One self-contained C file defining every symbol of ``bg_model.h``.
 
@@ -557,9 +749,10 @@ def generate_c(system: EquationSystem, *, model_id: str = "model", jacobian: boo
     """
     layout = Layout.of(system)
     nx, nu, ny = len(layout.states), len(layout.inputs), len(layout.outputs)
-    big = [b.size for b in system.blocks if b.size > STACK_BLOCK]
-    voff = _warm_slots(system)[1] + max([2 * n * n + 5 * n for n in big], default=0)
-    fns = []
+    # V, the crossing locals of chunked functions, follows the block matrices
+    # (chunked functions keep every linear block's matrix in work)
+    voff = _warm_slots(system)[1] + max([2 * b.size * b.size + 5 * b.size for b in system.blocks], default=0)
+    fns, chunks = [], []
     work = _WORK_HEADER
 
     # --- derivatives: every dx[k] is stored as soon as it is known
@@ -580,8 +773,9 @@ def generate_c(system: EquationSystem, *, model_id: str = "model", jacobian: boo
         for name, outs, steps, setup in (
                 ("bg_derivatives", ("dx",), system.derivative_program(), der_setup),
                 ("bg_outputs", ("y",), system.output_program(), out_setup)):
-            text, need = _function(system, layout, name, outs, steps, setup, voff)
-            fns.append(text)
+            texts, need = _function(system, layout, name, outs, steps, setup, voff)
+            fns.append(texts[0])
+            chunks.extend(texts[1:])
             work = max(work, need)
         fns.append(_FD_JACOBIAN.format(nx=nx, nu=nu, ny=ny, w=work))
         work += 3 * nx + nu + 2 * ny + 8
@@ -593,7 +787,7 @@ def generate_c(system: EquationSystem, *, model_id: str = "model", jacobian: boo
             pdef=_doubles(v for _, _, v, _ in system.parameters),
             udef=_doubles(i[2] for i in system.inputs),
             x0=_doubles(system.initial_state()),
-        ) + "\n" + "\n\n".join(fns) + "\n" + _BATCH
+        ) + "\n" + "\n\n".join(fns) + "\n" + _BATCH + _units(chunks)
 
     # --- jacobian: zero the requested matrices, store every entry once it is known
     jp = jacobian_program(system)
@@ -630,8 +824,9 @@ def generate_c(system: EquationSystem, *, model_id: str = "model", jacobian: boo
             ("bg_derivatives", ("dx",), system.derivative_program(), der_setup),
             ("bg_outputs", ("y",), system.output_program(), out_setup),
             ("bg_jacobian", arrays, jp.steps, jac_setup)):
-        text, need = _function(system, layout, name, outs, steps, setup, voff)
-        fns.append(text)
+        texts, need = _function(system, layout, name, outs, steps, setup, voff)
+        fns.append(texts[0])
+        chunks.extend(texts[1:])
         work = max(work, need)
 
     head = _HEAD.format(
@@ -643,7 +838,7 @@ def generate_c(system: EquationSystem, *, model_id: str = "model", jacobian: boo
         udef=_doubles(i[2] for i in system.inputs),
         x0=_doubles(system.initial_state()),
     )
-    return head + "\n" + "\n\n".join(fns) + "\n" + _BATCH
+    return head + "\n" + "\n\n".join(fns) + "\n" + _BATCH + _units(chunks)
 
 
 # ================================================================ compiling
@@ -766,8 +961,58 @@ def _compile(source: str, n_statements: int, progress: Callable[[str], None] | N
     return so
 
 
+def _jobs() -> int:
+    """Compiler processes to run at once: ``$BONDGRAPH_C_JOBS``, else the CPUs this process may use."""
+    env = os.environ.get("BONDGRAPH_C_JOBS", "").strip()
+    if env.isdigit() and int(env) > 0:
+        return int(env)
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _run_all(commands: list[list[str]], cwd: Path) -> list[subprocess.CompletedProcess]:
+    """Run the compiler commands in ``cwd``, at most :func:`_jobs` at a time; their results in order.
+
+    Each one's messages go to a file (no pipe to fill); after the first
+    failure no new command starts, the running ones still finish.
+    """
+    results: list = [None] * len(commands)
+    running: dict = {}
+    todo = list(enumerate(commands))
+    failed = False
+    try:
+        while running or (todo and not failed):
+            while todo and not failed and len(running) < _jobs():
+                i, c = todo.pop(0)
+                log = open(cwd / f".cc{i}.log", "w+", encoding="utf-8")
+                running[i] = (subprocess.Popen(c, cwd=cwd, stdout=log, stderr=subprocess.STDOUT), log)
+            finished = [i for i, (proc, _) in running.items() if proc.poll() is not None]
+            if not finished:
+                time.sleep(0.005)
+                continue
+            for i in finished:
+                proc, log = running.pop(i)
+                log.seek(0)
+                text = log.read()
+                log.close()
+                results[i] = subprocess.CompletedProcess(proc.args, proc.returncode, "", text)
+                failed = failed or proc.returncode != 0
+    finally:
+        for proc, log in running.values():
+            proc.kill()
+            proc.wait()
+            log.close()
+    return [r for r in results if r is not None]
+
+
 def _build(source: str, cmd: list[str], so: Path) -> None:
-    """Compile ``source`` into ``so`` and sign it (see :func:`_compile`); file-system errors raise OSError."""
+    """Compile ``source`` into ``so`` and sign it (see :func:`_compile`); file-system errors raise OSError.
+
+    A source with unit marks (:func:`split_units`) is compiled unit by unit
+    (``-c``, in parallel) and linked; otherwise in one compiler call.
+    """
     from .. import cache
 
     # build in a private subfolder under the final names (so the output does
@@ -775,12 +1020,26 @@ def _build(source: str, cmd: list[str], so: Path) -> None:
     build = Path(tempfile.mkdtemp(prefix=".build-", dir=so.parent))
     try:
         c_file, built = build / so.with_suffix(".c").name, build / so.name
-        c_file.write_text(source, encoding="utf-8")
+        units = split_units(source)
+        if len(units) == 1:
+            c_file.write_text(source, encoding="utf-8")
+            commands = [cmd + ["-o", built.name, c_file.name, "-lm"]]
+        else:
+            c_file.write_text(source, encoding="utf-8")  # kept if the build fails
+            objects, commands = [], []
+            for k, text in enumerate(units):
+                unit = build / f"{so.stem}_{k}.c"
+                unit.write_text(text, encoding="utf-8")
+                objects.append(unit.with_suffix(".o").name)
+                commands.append(cmd + ["-c", "-o", objects[-1], unit.name])
         try:
-            proc = subprocess.run(cmd + ["-o", built.name, c_file.name, "-lm"], cwd=build,
-                                  capture_output=True, text=True)
+            results = _run_all(commands, build)
+            if len(units) > 1 and all(r.returncode == 0 for r in results):
+                results.append(subprocess.run(cmd + ["-o", built.name] + objects + ["-lm"], cwd=build,
+                                              capture_output=True, text=True))
         except OSError as e:  # missing, not executable, ...
             raise CompilerUnavailable(f"cannot run C compiler '{cmd[0]}': {e}") from None
+        proc = next((r for r in results if r.returncode != 0), results[-1])
         if proc.returncode != 0 or not built.is_file():
             message = _tail(proc.stderr or proc.stdout) or f"exit status {proc.returncode}"
             if _toolchain_problem(cmd) is not None:
