@@ -242,6 +242,7 @@ class _Emitter:
         # statements to emit as soon as a symbol is known: results are stored
         # right away, so no value stays live to the end of a huge function
         self.sinks: dict = {}
+        self.tangents = 0  # doubles of G (flat linear blocks' tangents), after V in work
 
     def sink(self, sym, statement: str) -> None:
         self.sinks.setdefault(sym, []).append(statement)
@@ -395,22 +396,115 @@ class _Emitter:
             self.define(nm.fresh(a.symbol), nm.expr(a.expr), ind)
         for i, r in enumerate(b.residuals):
             L.append(f"{ind}work[{ro + i}] = {nm.expr(r)};")
-        prefix = f"b{bid}"
-
-        def local(text: str) -> str:
-            return _TANGENT_LOCAL.sub(lambda m: prefix + m.group(1), text)
-
-        rows = emit_tangents(b, nm.expr, lambda lhs, rhs: L.append(f"{ind}const double {local(lhs)} = {local(rhs)};"))
-        L.append(f"{ind}for (int i_ = 0; i_ < {n * n}; ++i_) work[{jo} + i_] = 0.0;")
-        for i, row in enumerate(rows):
-            for k, c in row:
-                L.append(f"{ind}work[{jo + i * n + k}] = {local(c)};")
+        self._loop_tangents(b, ind, f"b{bid}", jo)
         L.append(f"{ind}{{ int piv_[{n}]; int rc_ = bg_lu_solve({n}, work + {jo}, work + {ro}, piv_); "
                  f"if (rc_) BG__FAIL({bid}, rc_ == 2 ? {_NAN_MATRIX} : {_SINGULAR}); }}")
         for k, tv in enumerate(b.tears):
             self.define(nm.fresh(tv), f"0.0 - work[{ro + k}]", ind)
         for a in b.inner:
             self.define(nm.fresh(a.symbol), nm.expr(a.expr), ind)
+
+    def _loop_tangents(self, b: Block, ind: str, prefix: str, jo: int) -> None:
+        """The Newton matrix of a linear block into ``work[jo..]``: :func:`emit_tangents` with loops.
+
+        The same sums of the same terms in the same order, so the same
+        numbers: tangent k of inner variable i, ``_g<i>_<k>`` there, is
+        ``G[base_i + q]`` here, where q is the position of tear k in an order
+        that makes each variable's dependence on the tears a run of positions
+        (tears sorted by how many inner variables depend on them).  Positions
+        with the same terms are written by one loop.  ``G`` (``$bg-tangents``)
+        follows ``V`` in ``work``.
+        """
+        nm, L, n = self.nm, self.lines, b.size
+        masks = b.masks
+        local = {a.symbol: i for i, a in enumerate(b.inner)}
+        tear_k = {tv: k for k, tv in enumerate(b.tears)}
+        count = [0] * n
+        for a in b.inner:
+            m = masks[a.symbol]
+            for k in range(n):
+                if (m >> k) & 1:
+                    count[k] += 1
+        order = sorted(range(n), key=lambda k: (-count[k], k))  # position -> tear
+        pos = [0] * n
+        for q, k in enumerate(order):
+            pos[k] = q
+        base: dict = {}  # inner index -> offset of its tangent at position 0 (G index = base + q)
+        gsize = self.tangents
+        pd = [0]
+
+        def positions(m: int) -> list[int]:
+            return sorted(pos[k] for k in range(n) if (m >> k) & 1)
+
+        def partials(parts) -> list:
+            out = []
+            for a, d in parts:
+                if d.is_Number:
+                    out.append((a, nm.expr(d)))
+                else:
+                    pd[0] += 1
+                    name = f"{prefix}pd{pd[0]}"
+                    self.define(name, nm.expr(d), ind)
+                    out.append((a, name))
+            return out
+
+        def active(pn, q: int) -> tuple:
+            k = order[q]
+            sig = []
+            for j, (x, _) in enumerate(pn):
+                t = tear_k.get(x)
+                if t is not None:
+                    if t == k:
+                        sig.append(j)
+                elif (masks.get(x, 0) >> k) & 1:
+                    sig.append(j)
+            return tuple(sig)
+
+        def segments(pn, qs: list[int]):
+            """Runs of consecutive positions with the same active terms: (start, end, terms)."""
+            out = []
+            for q in qs:
+                sig = active(pn, q)
+                if out and out[-1][1] == q and out[-1][2] == sig:
+                    out[-1][1] = q + 1
+                else:
+                    out.append([q, q + 1, sig])
+            return out
+
+        def terms(pn, sig, q: str) -> str:
+            parts = []
+            for j in sig:
+                x, d = pn[j]
+                parts.append(d if x in tear_k else f"{d}*G[{base[local[x]]} + {q}]")
+            return " + ".join(parts) if parts else "0.0"
+
+        def write(lhs, pn, segs) -> None:
+            for s0, s1, sig in segs:
+                if s1 - s0 == 1:
+                    L.append(f"{ind}{lhs(str(s0))} = {terms(pn, sig, str(s0))};")
+                else:
+                    L.append(f"{ind}for (int q_ = {s0}; q_ < {s1}; ++q_) {lhs('q_')} = {terms(pn, sig, 'q_')};")
+
+        for i, (a, parts) in enumerate(zip(b.inner, b.partials)):
+            pn = partials(parts)
+            qs = positions(masks[a.symbol])
+            if not qs:
+                continue
+            base[i] = gsize - qs[0]
+            gsize += qs[-1] - qs[0] + 1
+            write(lambda q, o=base[i]: f"G[{o} + {q}]", pn, segments(pn, qs))
+        self.tangents = gsize
+        L.append(f"{ind}for (int i_ = 0; i_ < {n * n}; ++i_) work[{jo} + i_] = 0.0;")
+        table = "{" + ", ".join(str(k) for k in order) + "}"
+        for r, (parts, mask) in enumerate(zip(b.res_partials, b.res_masks)):
+            pn = partials(parts)
+            segs = [sg for sg in segments(pn, positions(mask)) if sg[2]]
+            for s0, s1, sig in segs:
+                if s1 - s0 == 1:
+                    L.append(f"{ind}work[{jo + r * n + order[s0]}] = {terms(pn, sig, str(s0))};")
+                else:
+                    L.append(f"{ind}{{ static const int P_[{n}] = {table}; for (int q_ = {s0}; q_ < {s1}; ++q_) "
+                             f"work[{jo + r * n} + P_[q_]] = {terms(pn, sig, 'q_')}; }}")
 
     def _newton_matrix(self, b: Block, ind: str) -> None:
         """J0_ = d residuals / d tears, by forward-mode tangents (code size ~ structural nonzeros)."""
@@ -538,10 +632,8 @@ def _chunk_setting() -> tuple[int | None, int]:
     return CHUNK_STEPS, CHUNK_LINES
 
 
-#: tangent locals of emit_tangents (renamed per block in flat linear blocks)
-_TANGENT_LOCAL = re.compile(r"\b_(g\d+_\d+|pd\d+)\b")
-#: function-scope locals of chunked functions: program variables and flat tangents
-_LOCAL = re.compile(r"\b(?:v\d+|b\d+(?:g\d+_\d+|pd\d+))\b")
+#: function-scope locals of chunked functions: program variables and the partials of flat blocks
+_LOCAL = re.compile(r"\b(?:v\d+|b\d+pd\d+)\b")
 _C_COMMENT = re.compile(r"/\*.*?\*/", re.S)
 
 
@@ -576,7 +668,8 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     for i, items in enumerate(chunks):
         fn = f"bg__{name[3:]}_{i}"
         protos.append(f"BG__HIDDEN int {fn}{csig};")
-        text = [f"BG__HIDDEN int {fn}{csig}", "{", prologue + (" double *V = work + %d; (void)V;" % voff)]
+        text = [f"BG__HIDDEN int {fn}{csig}", "{",
+                prologue + f" double *V = work + {voff}; (void)V; double *G = V + {len(slots)}; (void)G;"]
         text += [f"    const double {v} = V[{slots[v]}];" for v in loads[i]]
         text += items
         text += [f"    V[{slots[v]}] = {v};" for v in stores[i]]
@@ -585,7 +678,7 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     main = protos + [f"int {name}{sig}", "{", prologue] + head + ["    int rc_;"]
     main += [f"    if ((rc_ = bg__{name[3:]}_{i}({args}))) return rc_;" for i in range(len(chunks))]
     main += tail + ["    return BG_OK;", "}"]
-    return ["\n".join(main)] + parts, max(em.work, voff + len(slots))
+    return ["\n".join(main)] + parts, max(em.work, voff + len(slots) + em.tangents)
 
 
 def _split_items(items: list[str], chunk_lines: int) -> tuple[list[list[str]], list[set]]:
