@@ -390,19 +390,32 @@ class _Emitter:
         ro = jo + n * n
         self.work = max(self.work, ro + n)
         L.append(f"{ind}/* block {bid}: linear, {n} tear(s); {_comment(', '.join(b.origins[:6]))} */")
+        # each inner expression is printed once, with the tears as marks,
+        # and written twice: at tears = 0 and, renamed, after the solve
+        for k, tv in enumerate(b.tears):
+            nm.names[tv] = f"@T{k}@"
+        first = [nm.fresh(a.symbol) for a in b.inner]
+        texts = [nm.expr(a.expr) for a in b.inner]
+        for lhs, text in zip(first, texts):
+            self.define(lhs, _TEAR_MARK.sub("0.0", text), ind)
         for tv in b.tears:
             nm.names[tv] = "0.0"
-        for a in b.inner:
-            self.define(nm.fresh(a.symbol), nm.expr(a.expr), ind)
         for i, r in enumerate(b.residuals):
             L.append(f"{ind}work[{ro + i}] = {nm.expr(r)};")
         self._loop_tangents(b, ind, f"b{bid}", jo)
         L.append(f"{ind}{{ int piv_[{n}]; int rc_ = bg_lu_solve({n}, work + {jo}, work + {ro}, piv_); "
                  f"if (rc_) BG__FAIL({bid}, rc_ == 2 ? {_NAN_MATRIX} : {_SINGULAR}); }}")
+        tears = []
         for k, tv in enumerate(b.tears):
-            self.define(nm.fresh(tv), f"0.0 - work[{ro + k}]", ind)
-        for a in b.inner:
-            self.define(nm.fresh(a.symbol), nm.expr(a.expr), ind)
+            tears.append(nm.fresh(tv))
+            self.define(tears[-1], f"0.0 - work[{ro + k}]", ind)
+        second = {old: nm.fresh(a.symbol) for old, a in zip(first, b.inner)}
+
+        def again(m):
+            return tears[int(m.group(1))] if m.group(1) is not None else second.get(m.group(0), m.group(0))
+
+        for old, text in zip(first, texts):
+            self.define(second[old], _AGAIN.sub(again, text), ind)
 
     def _loop_tangents(self, b: Block, ind: str, prefix: str, jo: int) -> None:
         """The Newton matrix of a linear block into ``work[jo..]``: :func:`emit_tangents` with loops.
@@ -634,6 +647,8 @@ def _chunk_setting() -> tuple[int | None, int]:
 
 #: function-scope locals of chunked functions: program variables and the partials of flat blocks
 _LOCAL = re.compile(r"\b(?:v\d+|b\d+pd\d+)\b")
+_TEAR_MARK = re.compile(r"@T\d+@")
+_AGAIN = re.compile(r"@T(\d+)@|\bv\d+\b")
 _C_COMMENT = re.compile(r"/\*.*?\*/", re.S)
 
 
