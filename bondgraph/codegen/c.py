@@ -80,6 +80,8 @@ STACK_BLOCK = 32
 CHUNK_STEPS: int | None = 3000
 CHUNK_LINES = 400
 UNIT_LINES = 8000
+#: Split sources up to this many lines are compiled with -O2 (see :func:`compiler_command`).
+SPLIT_O2_LINES = 30000
 
 # reason codes written to work[1]
 _SINGULAR, _NAN_MATRIX, _NO_CONVERGENCE, _NAN_DERIVATIVE, _NAN_JACOBIAN, _NL_FAILED = 1, 2, 3, 4, 5, 6
@@ -981,10 +983,20 @@ def _cache_dir() -> Path:
     return cache.private_temp_dir()
 
 
-def compiler_command(n_statements: int = 0) -> list[str]:
-    """The compiler and its flags (without file names)."""
+def compiler_command(n_statements: int = 0, split_lines: int | None = None) -> list[str]:
+    """The compiler and its flags (without file names).
+
+    ``split_lines``: the source is split into translation units of bounded
+    functions (this many lines in all); gcc's time is then linear in the size
+    and ``-O2`` is used up to :data:`SPLIT_O2_LINES` lines (chain N = 32:
+    -O2 doubles gcc's CPU time, 7.5 -> 15.6 s, and makes the right-hand side
+    1.5x faster, 72 -> 46 us), ``-O1`` above.
+    """
     cc = os.environ.get("BONDGRAPH_CC") or CC
-    opt = "-O1" if n_statements > BIG_PROGRAM else "-O2"
+    if split_lines is not None:
+        opt = "-O1" if split_lines > SPLIT_O2_LINES else "-O2"
+    else:
+        opt = "-O1" if n_statements > BIG_PROGRAM else "-O2"
     return [cc, "-shared", "-fPIC", opt, "-std=c99", f"-I{codegen_dir()}"]
 
 
@@ -1045,7 +1057,8 @@ def _compile(source: str, n_statements: int, progress: Callable[[str], None] | N
     """
     from .. import cache
 
-    cmd = compiler_command(n_statements)
+    split = len(split_units(source)) > 1
+    cmd = compiler_command(n_statements, source.count("\n") if split else None)
     so = _library_path(source, cmd)
     if cache.verify_file(so):
         return so

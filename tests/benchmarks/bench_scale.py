@@ -1,15 +1,16 @@
 """Scale benchmark of issue 9: serial chains of N identical 3D links, equations to C to RHS.
 
-Run:  python tests/benchmarks/bench_scale.py [--sizes 4 8 16 32] [--big] [--cap SECONDS]
-                                             [--no-hand] [--batch B] [--build-max N]
+Run:  python tests/benchmarks/bench_scale.py [--sizes 4 8 16 32 64] [--cap SECONDS]
+                                             [--no-hand] [--batch B] [--build-max N] [--robot FILE.bg ...]
 
 Every chain is N copies of one link (``random_chain(1, seed)``: full inertia
 tensor from a random rotation, COM off the joint axis, MDH geometry with
 alpha, a, d, theta_offset all non-zero), built with the Python API
 (``bondgraph.mechanics.add_serial_chain``, the code path of
-``bench_engine.chain``), torque-driven at every joint.  ``--big`` adds N = 64
-(very slow to build; ``--build-max 32`` stops it after the C is
-generated, for the time to equations and the code size).  The 16-DOF ``robots/hand.bg`` (built from the library's
+``bench_engine.chain``), torque-driven at every joint; ``--build-max N`` stops the chains above N
+after the C is generated (time to equations and code size only).
+``--robot FILE.bg`` adds any ``.bg`` model (the robots of the issue "The full
+mobile manipulator" once they exist).  The 16-DOF ``robots/hand.bg`` (built from the library's
 ``hand.bg``/``finger.bg``/``mdh_chain.bg``) is added as the nearest thing to
 the issue's 16-DOF upper body, which the library cannot build yet.
 
@@ -22,10 +23,13 @@ takes longer than ``--cap`` seconds (default 900).  Columns:
   ``assign_causality`` and ``derive_equations``, after a warm-up on a 1-link
   chain (lazy imports) and with the sympy cache cleared.
 * C lines: lines of ``generate_c(system, jacobian=False)``, the source the C
-  backend compiles by default; and the longest function in it.
+  backend compiles by default; the longest function in it; its translation
+  units (more than one: split into chunk functions, compiled in parallel);
+  generate: CPU time of ``generate_c`` (sympy printing).
 * gcc: CPU time of the compiler processes (``RUSAGE_CHILDREN`` user + system)
-  for ``compile_c_model`` on an empty cache; peak: ``ru_maxrss`` of the
-  largest compiler process.  On Linux a forked child starts with its
+  for compiling that source on an empty cache (what ``compile_c_model`` does
+  after generating it), its wall time ("gcc wall"), and the optimisation
+  flag; peak: ``ru_maxrss`` of the largest compiler process.  On Linux a forked child starts with its
   parent's resident size, so the peak is never below the benchmark
   process's own size at the fork (printed as the "fork floor"): a peak near
   that floor means gcc itself used less.
@@ -98,6 +102,12 @@ def build_hand():
     return bondgraph.load_model(ROOT / "robots" / "hand.bg")
 
 
+def build_file(path: str):
+    import bondgraph
+
+    return bondgraph.load_model(Path(path))
+
+
 # --------------------------------------------------------------- pinocchio
 def pin_model(data: dict):
     import pinocchio as pin
@@ -168,7 +178,8 @@ def emit(**kw) -> None:
 def child(which: str, batch: int, build: bool = True) -> None:
     import bondgraph  # noqa: F401  (sizes the sympy cache before sympy loads)
     from bondgraph.causality import assign_causality
-    from bondgraph.codegen.c import compile_c_model, generate_c
+    from bondgraph.codegen import c as cgen
+    from bondgraph.codegen.c import generate_c
     from bondgraph.equations import derive_equations
 
     from sympy.core.cache import clear_cache
@@ -177,27 +188,35 @@ def child(which: str, batch: int, build: bool = True) -> None:
     derive_equations(assign_causality(build_chain(1)))
     clear_cache()
     gc.collect()
-    n = None if which == "hand" else int(which)
+    n = int(which) if which.isdigit() else None
     c0, w0 = time.process_time(), time.perf_counter()
-    model = build_hand() if n is None else build_chain(n)
+    model = build_chain(n) if n is not None else build_hand() if which == "hand" else build_file(which)
     system = derive_equations(assign_causality(model))
     emit(stage="equations", cpu=time.process_time() - c0, wall=time.perf_counter() - w0,
          states=len(system.states), steps=len(system.program))
 
+    c0 = time.process_time()
     source = generate_c(system, jacobian=False)
+    gen_cpu = time.process_time() - c0
     funcs = [f.count("\n") for f in source.split("\n}\n")]
-    emit(stage="generate", lines=source.count("\n"), mbytes=len(source) / 1e6, longest=max(funcs))
+    units = cgen.split_units(source)
+    emit(stage="generate", lines=source.count("\n"), mbytes=len(source) / 1e6, longest=max(funcs),
+         units=len(units), cpu=gen_cpu)
 
     if not build:
         return
     r0_self = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     w0 = time.perf_counter()
-    cm = compile_c_model(system)
+    # what compile_c_model does after generate_c (the source is not generated twice)
+    n_statements = cgen._count_statements(system)
+    so = cgen._compile(source, n_statements, None)
+    cm = cgen.CModel(system, so, source, symbolic_jacobian_on_demand=cgen._want_symbolic_jacobian(system))
     r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    cmd = cgen.compiler_command(n_statements, source.count("\n") if len(units) > 1 else None)
     emit(stage="gcc", cpu=(r1.ru_utime - r0.ru_utime) + (r1.ru_stime - r0.ru_stime),
          wall=time.perf_counter() - w0, peak_mb=r1.ru_maxrss / 1024.0, fork_floor_mb=r0_self / 1024.0,
-         fresh_lines=cm.source.count("\n"))
+         opt=next(f for f in cmd if f.startswith("-O")), jobs=cgen._jobs())
 
     rng = np.random.default_rng(1)
     x = system.initial_state() + rng.uniform(-0.3, 0.3, len(system.states))
@@ -241,7 +260,7 @@ def run_one(which: str, args) -> dict:
         env = dict(os.environ, BONDGRAPH_CACHE_DIR=cache, PYTHONPATH=str(ROOT))
         env.pop("BONDGRAPH_CACHE", None)
         cmd = [sys.executable, __file__, "--child", which, "--batch", str(args.batch)]
-        if args.build_max is not None and which != "hand" and int(which) > args.build_max:
+        if args.build_max is not None and which.isdigit() and int(which) > args.build_max:
             cmd.append("--no-build")
         # its own process group, so that a stop also ends the compiler it may be running
         proc = subprocess.Popen(cmd, stdout=subprocess.PIPE, text=True, env=env, start_new_session=True)
@@ -280,8 +299,8 @@ def fmt(rec: dict | None, key: str, scale: float = 1.0, spec: str = ".2f") -> st
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--sizes", type=int, nargs="+", default=[4, 8, 16, 32])
-    ap.add_argument("--big", action="store_true", help="add N = 64 (very slow to build)")
+    ap.add_argument("--sizes", type=int, nargs="+", default=[4, 8, 16, 32, 64])
+    ap.add_argument("--robot", nargs="+", default=[], metavar="FILE.bg", help="also these .bg models")
     ap.add_argument("--no-hand", action="store_true", help="skip robots/hand.bg")
     ap.add_argument("--cap", type=float, default=900.0, help="seconds allowed per stage per model")
     ap.add_argument("--batch", type=int, default=1000, help="states per derivatives_batch call")
@@ -293,28 +312,31 @@ def main() -> None:
         child(args.child, args.batch, not args.no_build)
         return
 
-    sizes = sorted(set(args.sizes + ([64] if args.big else [])))
+    sizes = sorted(set(args.sizes))
     print(f"# {time.strftime('%Y-%m-%d %H:%M:%S %Z')}, load average {os.getloadavg()}, python {sys.version.split()[0]}")
-    models = [str(n) for n in sizes] + ([] if args.no_hand else ["hand"])
+    models = [str(n) for n in sizes] + ([] if args.no_hand else ["hand"]) + [str(Path(r).resolve()) for r in args.robot]
     res = {}
     for which in models:
         print(f"running {which} ...", file=sys.stderr, flush=True)
         res[which] = run_one(which, args)
 
-    print("\n| model | states | equations CPU [s] | C lines | longest function [lines] | gcc CPU [s] "
-          "| gcc peak [MB] | RHS one call [us] | bare C call [us] | RHS per state, batch [us] | pinocchio ABA [us] "
-          "| RHS / ABA |")
-    print("|" + " --- |" * 12)
+    print("\n| model | states | equations CPU [s] | C lines | longest function [lines] | units | generate CPU [s] "
+          "| gcc CPU [s] | gcc wall [s] | flag | gcc peak [MB] | RHS one call [us] | bare C call [us] "
+          "| RHS per state, batch [us] | pinocchio ABA [us] | RHS / ABA |")
+    print("|" + " --- |" * 16)
     for which in models:
         r = res[which]
         eq, gen, gcc, rhs, pin = (r.get(k) for k in ("equations", "generate", "gcc", "rhs", "pin"))
-        name = "robots/hand.bg (16 DOF)" if which == "hand" else f"chain N = {which}"
+        name = "robots/hand.bg (16 DOF)" if which == "hand" else f"chain N = {which}" if which.isdigit() \
+            else Path(which).name
         ratio = f"{rhs['one'] / pin['aba']:.2f}" if rhs and pin and pin.get("available") else "-"
         print(f"| {name} | {eq['states'] if eq else '-'} | {fmt(eq, 'cpu')} | {fmt(gen, 'lines', 1, ',d')} "
-              f"| {fmt(gen, 'longest', 1, ',d')} | {fmt(gcc, 'cpu', 1, '.1f')} | {fmt(gcc, 'peak_mb', 1, '.0f')} "
+              f"| {fmt(gen, 'longest', 1, ',d')} | {fmt(gen, 'units', 1, 'd')} | {fmt(gen, 'cpu', 1, '.1f')} "
+              f"| {fmt(gcc, 'cpu', 1, '.1f')} | {fmt(gcc, 'wall', 1, '.1f')} | {gcc['opt'] if gcc else '-'} "
+              f"| {fmt(gcc, 'peak_mb', 1, '.0f')} "
               f"| {fmt(rhs, 'one', 1e6)} | {fmt(rhs, 'bare', 1e6)} | {fmt(rhs, 'batch', 1e6)} | {fmt(pin, 'aba', 1e6)} | {ratio} |")
         if "stopped" in r:
-            print(f"|   ({name}: stopped: {r['stopped']}) |" + " |" * 11)
+            print(f"|   ({name}: stopped: {r['stopped']}) |" + " |" * 15)
     floors = [r["gcc"]["fork_floor_mb"] for r in res.values() if "gcc" in r]
     if floors:
         print(f"gcc peak floor (the benchmark process's own resident size at the fork): "
@@ -334,6 +356,7 @@ def main() -> None:
     chains = [n for n in sizes if n >= 8 and all(k in res[str(n)] for k in ("gcc", "rhs"))]
     if len(chains) >= 2:
         print(f"growth exponents over N = {chains}: gcc CPU {slope(chains, col(chains, 'gcc', 'cpu')):.2f}, "
+              f"gcc peak {slope(chains, col(chains, 'gcc', 'peak_mb')):.2f}, "
               f"RHS one call {slope(chains, col(chains, 'rhs', 'one')):.2f}, "
               f"bare C call {slope(chains, col(chains, 'rhs', 'bare')):.2f}, "
               f"RHS per state in a batch {slope(chains, col(chains, 'rhs', 'batch')):.2f}")
