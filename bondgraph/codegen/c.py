@@ -27,7 +27,17 @@ at allocation): ``work[0]`` and ``work[1]`` receive a diagnostic when a
 function fails (the 1-based block number in ``system.blocks`` or the state
 index, and a reason code); then the warm starts of the nonlinear blocks
 (their last solution, one double per tear, kept between calls); then the
-matrices of large blocks.
+matrices of large blocks (and, in split functions, of every linear block);
+then, in split functions, ``V`` (the values that cross from one chunk
+function to a later one) and ``G`` (the tangents of flat linear blocks).
+
+Splitting (:data:`CHUNK_STEPS`, ``$BONDGRAPH_C_CHUNK``): a function whose
+program is big is written as chunk functions of bounded size called in turn
+by the contract function, and the chunks go into several translation units
+(:func:`split_units`; one file with ``/* @bg-unit */`` marks, valid C as a
+whole, which is what the FMU export compiles) built in parallel
+(``$BONDGRAPH_C_JOBS``) and linked into one library.  The numbers are the
+unsplit ones, bit for bit (``tests/test_c_split.py``).
 """
 from __future__ import annotations
 
@@ -445,8 +455,21 @@ class _Emitter:
         for q, k in enumerate(order):
             pos[k] = q
         base: dict = {}  # inner index -> offset of its tangent at position 0 (G index = base + q)
-        gsize = self.tangents
         pd = [0]
+        # G storage is reused: a tangent's doubles are free once the last inner
+        # variable that reads it is written (those the residuals read are kept)
+        last: dict = {}
+        for j, parts in enumerate(b.partials):
+            for x, _ in parts:
+                if x in local:
+                    last[local[x]] = j
+        for parts in b.res_partials:
+            for x, _ in parts:
+                if x in local:
+                    last[local[x]] = len(b.inner)
+        free: dict = {}  # size -> offsets
+        expiring: dict = {}  # inner index j -> (offset, size) of tangents last read by j
+        top = 0
 
         def positions(m: int) -> list[int]:
             return sorted(pos[k] for k in range(n) if (m >> k) & 1)
@@ -501,14 +524,21 @@ class _Emitter:
                     L.append(f"{ind}for (int q_ = {s0}; q_ < {s1}; ++q_) {lhs('q_')} = {terms(pn, sig, 'q_')};")
 
         for i, (a, parts) in enumerate(zip(b.inner, b.partials)):
+            for off, size in expiring.pop(i - 1, ()):
+                free.setdefault(size, []).append(off)
             pn = partials(parts)
             qs = positions(masks[a.symbol])
             if not qs:
                 continue
-            base[i] = gsize - qs[0]
-            gsize += qs[-1] - qs[0] + 1
+            size = qs[-1] - qs[0] + 1
+            if free.get(size):
+                off = free[size].pop()
+            else:
+                off, top = top, top + size
+            base[i] = off - qs[0]
             write(lambda q, o=base[i]: f"G[{o} + {q}]", pn, segments(pn, qs))
-        self.tangents = gsize
+            expiring.setdefault(last.get(i, i), []).append((off, size))
+        self.tangents = max(self.tangents, top)
         L.append(f"{ind}for (int i_ = 0; i_ < {n * n}; ++i_) work[{jo} + i_] = 0.0;")
         table = "{" + ", ".join(str(k) for k in order) + "}"
         for r, (parts, mask) in enumerate(zip(b.res_partials, b.res_masks)):
