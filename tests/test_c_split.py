@@ -155,6 +155,7 @@ def test_parallel_jobs_setting(monkeypatch):
     assert cmod._jobs() >= 1
 
 
+@pytest.mark.slow  # two FMU builds and four simulations: about 15 s CPU
 def test_split_fmu_validates_and_matches_the_unsplit_fmu(monkeypatch, tmp_path):
     """The finger exported with the split: fmpy validates it, and Co-Simulation gives the unsplit FMU's numbers
     and matches ``simulate`` to the export tests' tolerance."""
