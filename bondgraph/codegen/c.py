@@ -87,7 +87,11 @@ STACK_BLOCK = 32
 #: of CPUs) and linked into one library.  ``$BONDGRAPH_C_CHUNK=L`` sets both
 #: CHUNK_STEPS and CHUNK_LINES to L (tests use a tiny L so that small models
 #: take the split path); ``$BONDGRAPH_C_CHUNK=0`` turns splitting off.
-CHUNK_STEPS: int | None = 3000
+#: 12000: models that gcc builds quickly in one piece stay unsplit (under load:
+#: chain N = 8, 5.6 k statements, 1.5 s gcc CPU unsplit at -O1 against 2.8 s
+#: split at -O2; robots/hand.bg, 10.8 k, 2.3 s against 8.1 s), bigger ones
+#: split (chain N = 16, 19.4 k: 9.1 s unsplit, 7.3 s split at -O2).
+CHUNK_STEPS: int | None = 12000
 CHUNK_LINES = 400
 UNIT_LINES = 8000
 #: Split sources up to this many lines are compiled with -O2 (see :func:`compiler_command`).
