@@ -135,6 +135,13 @@ class _CPrinter(C99CodePrinter):
     def _print_sign(self, expr):  # noqa: N802
         return f"bg__sign({self._print(expr.args[0])})"
 
+    # every value is a double: sympy prints abs() (int abs, implicitly declared:
+    # garbage from a double argument) when its argument `is_integer`, e.g.
+    # Piecewise((3, c), (-3, True)), and that assumption query depends on the
+    # order sympy asks its facts in, so the printed C varied from run to run.
+    def _print_Abs(self, expr):  # noqa: N802
+        return f"fabs({self._print(expr.args[0])})"
+
     def _print_DiracDelta(self, expr):  # noqa: N802
         # the derivative of sign, Heaviside, abs, min, max: 0 away from the kink
         return "0.0"
