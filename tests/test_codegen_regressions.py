@@ -7,9 +7,11 @@ True, e.g. for ``Piecewise((3, c), (-3, True))`` or ``sign(x)``.  In our C
 every value is a double and ``<stdlib.h>`` is not included, so ``abs`` was
 implicitly declared and read an int register while the double went in a
 floating-point one: ``sinh(2*P/(Abs(P) + 1))`` gave -5.7e-7 instead of
-sinh(-3/2) = -2.129 (C and FMU; NumPy's ``abs`` was right).  Whether sympy
-can prove ``is_integer`` depends on the expression (and on the order it asks
-its facts in), so it showed up for some drawn expressions only.
+sinh(-3/2) = -2.129 (C and FMU; NumPy's ``abs`` was right).  The property
+test's batch holds such an expression only sometimes: its hypothesis draw is
+not the same in every process (two driver scripts calling the same
+``collect_expressions`` got 214 and 216 expressions, each reproducibly; not
+tied to PYTHONHASHSEED), so the failure looked flaky.
 
 Reference: ``sympy.N`` at 30 digits; tolerance ``1e-12 |ref|`` (the
 expressions are well conditioned at the points used: every condition is more

@@ -137,8 +137,7 @@ class _CPrinter(C99CodePrinter):
 
     # every value is a double: sympy prints abs() (int abs, implicitly declared:
     # garbage from a double argument) when its argument `is_integer`, e.g.
-    # Piecewise((3, c), (-3, True)), and that assumption query depends on the
-    # order sympy asks its facts in, so the printed C varied from run to run.
+    # Piecewise((3, c), (-3, True)) or sign(x).
     def _print_Abs(self, expr):  # noqa: N802
         return f"fabs({self._print(expr.args[0])})"
 
