@@ -1037,7 +1037,10 @@ def compiler_command(n_statements: int = 0, split_lines: int | None = None) -> l
         opt = "-O1" if split_lines > SPLIT_O2_LINES else "-O2"
     else:
         opt = "-O1" if n_statements > BIG_PROGRAM else "-O2"
-    return [cc, "-shared", "-fPIC", opt, "-std=c99", f"-I{codegen_dir()}"]
+    # an undeclared function (the integer abs() sympy once printed for a
+    # double) is an error, never a silent implicit declaration
+    return [cc, "-shared", "-fPIC", opt, "-std=c99", "-Werror=implicit-function-declaration",
+            f"-I{codegen_dir()}"]
 
 
 #: A program that uses what generated code uses (the two headers and libm):
