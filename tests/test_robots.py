@@ -472,7 +472,10 @@ def test_motor_variant_energy_is_conserved_without_inputs_and_dissipation():
     rel, res = energy_drift_figure("mobile_manipulator_motors", backend="c", params=NO_DISSIPATION)
     print(f"mobile_manipulator_motors: energy drift over 5 s {rel:.2e}")
     assert rel < RTOL
-    assert np.ptp(res["phi"]) > 0.1
+    # with Ra = 0 the shorted armatures hold the wheels (a stiff electrical spring, Km^2/La
+    # at the rotor, times kr^2 at the wheel); the arms swing and power flows through the motors
+    assert np.ptp(res["q_w2"]) > 0.1
+    assert np.abs(res["i_r"]).max() > 1e-2 and np.abs(res["i_l"]).max() > 1e-2
 
 
 @pytest.mark.slow     # the C build of 111 and 123 states (minutes of gcc today, issue 9)
