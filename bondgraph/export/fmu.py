@@ -354,9 +354,10 @@ def build_fmu(model_c_source: str, description: FmuDescription, out_path: str | 
         bin_dir.mkdir(parents=True)
         library = bin_dir / (d.identifier + suffix)
         say(f"compiling {d.identifier}{suffix} with {compiler}")
-        cmd = [cc, "-shared", "-fPIC", "-O2", "-I", str(src), "-I", str(fmi_include),
-               *extra_cflags, *[str(src / f) for f in c_files], "-o", str(library), "-lm"]
-        _compile(cmd, Path(tmp))
+        from .objcache import compile_objects  # objects are cached (bondgraph.cache, HMAC-checked)
+        objects = compile_objects(cc, ["-fPIC", "-O2", "-I.", "-I", str(fmi_include), *extra_cflags],
+                                  src, c_files, Path(tmp), say=say)
+        _compile([cc, "-shared", *extra_cflags, *[str(o) for o in objects], "-o", str(library), "-lm"], Path(tmp))
         if check_model:
             say("checking the compiled model against the description")
             _check_binary(library, d)

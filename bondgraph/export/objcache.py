@@ -1,0 +1,130 @@
+"""Compiled object files of FMU builds, kept in the private cache folder.
+
+Stage: a utility of :func:`bondgraph.export.fmu.build_fmu`.  Every C file of
+an FMU is compiled to an object file on its own (``gcc -c``) and the objects
+are linked into the shared library.  An object is reused when the same
+compiler command, the same compiler binary, the same C text and the same
+headers produced it before:
+
+* ``bg_solvers.c`` does not depend on the model, so it is compiled once for
+  every model;
+* ``bg_fmu.c`` includes the generated ``bg_fmu_config.h`` (GUID, sizes,
+  start values), so it is reused only for the same description;
+* the model C is reused when the model, the code generator and the flags
+  are unchanged (exporting the same model again, with other solver defaults
+  or another output file, only links).
+
+The key is a SHA-256 of the compiler command, the resolved compiler path with
+its size and modification time, the platform, the C text and the text of
+every header in the source folder (so a change in any header, generated or
+not, is a new key).  Entries are signed and checked with
+:func:`bondgraph.cache.sign_file` / :func:`bondgraph.cache.verify_file`
+(HMAC-SHA256 with the per-user secret): a damaged or planted object is
+compiled again, never linked.  With caching off (``BONDGRAPH_CACHE_DIR=``) or
+an unusable cache folder, objects are compiled in the build folder and
+thrown away.
+"""
+from __future__ import annotations
+
+import hashlib
+import os
+import shutil
+import sys
+import tempfile
+from concurrent.futures import ThreadPoolExecutor
+from pathlib import Path
+from typing import Callable, Sequence
+
+
+__all__ = ["compile_objects", "object_key"]
+
+_PREFIX = "fmu_"
+
+
+def _compiler_identity(cc: str) -> str:
+    try:
+        st = os.stat(cc)
+        return f"{os.path.realpath(cc)}:{st.st_size}:{st.st_mtime_ns}"
+    except OSError:
+        return cc
+
+
+def object_key(c_text: bytes, headers: Sequence[bytes], cmd: Sequence[str]) -> str:
+    """The cache key of one object file (hex SHA-256, 32 digits)."""
+    h = hashlib.sha256()
+    for part in (" ".join(cmd).encode(), _compiler_identity(cmd[0]).encode(),
+                 sys.platform.encode(), c_text, *headers):
+        h.update(len(part).to_bytes(8, "little"))
+        h.update(part)
+    return h.hexdigest()[:32]
+
+
+def _folder() -> Path | None:
+    from .. import cache
+
+    try:
+        folder, _why = cache.cache_folder()
+    except OSError:
+        return None
+    return folder
+
+
+def compile_objects(cc: str, flags: Sequence[str], src: Path, c_files: Sequence[str],
+                    build: Path, *, jobs: int | None = None,
+                    say: Callable[[str], None] = lambda _m: None) -> list[Path]:
+    """Object files (in ``build``) of ``src/<c_files>``: from the cache or compiled now.
+
+    ``flags`` are the compile flags without ``-c``/``-o`` and file names (they
+    are part of the key, include paths too: ``src`` itself is the working
+    folder of the compiler and must be named as ``-I.``, not by its temporary path).  Misses are compiled in parallel
+    (``jobs``, default the number of CPUs, at most the number of misses).
+    """
+    from .. import cache
+    from .fmu import _compile as _run
+
+    headers = [p.read_bytes() for p in sorted(src.glob("*.h"))]
+    cmd = [cc, "-c", *flags]
+    folder = _folder()
+    objects: list[Path] = []
+    misses: list[tuple[str, Path, Path | None]] = []
+    for name in c_files:
+        obj = build / (Path(name).stem + ".o")
+        objects.append(obj)
+        key = object_key((src / name).read_bytes(), headers, cmd)
+        entry = folder / f"{_PREFIX}{key}.o" if folder is not None else None
+        if entry is not None and cache.verify_file(entry):
+            shutil.copyfile(entry, obj)
+            continue
+        misses.append((name, obj, entry))
+    if not misses:
+        say("compiled objects reused from the cache")
+        return objects
+    say("compiling " + ", ".join(m[0] for m in misses))
+
+    def one(item: tuple[str, Path, Path | None]) -> None:
+        name, obj, entry = item
+        _run(cmd + [name, "-o", str(obj)], src)
+        if entry is None:
+            return
+        try:  # store a signed copy; a full or changed cache folder only costs the reuse
+            fd, tmp = tempfile.mkstemp(dir=entry.parent, prefix=f".{entry.name}.", suffix=".tmp")
+            os.close(fd)
+            tmp_path = Path(tmp)
+            try:
+                shutil.copyfile(obj, tmp_path)
+                cache.sign_file(tmp_path, entry)
+            finally:
+                if tmp_path.exists():
+                    tmp_path.unlink()
+        except OSError:
+            pass
+
+    n = max(1, min(len(misses), jobs or os.cpu_count() or 1))
+    if n == 1:
+        for item in misses:
+            one(item)
+    else:
+        with ThreadPoolExecutor(n) as pool:
+            for f in [pool.submit(one, item) for item in misses]:
+                f.result()
+    return objects
