@@ -15,9 +15,11 @@ headers produced it before:
   or another output file, only links).
 
 The key is a SHA-256 of the compiler command, the resolved compiler path with
-its size and modification time, the platform, the C text and the text of
-every header in the source folder (so a change in any header, generated or
-not, is a new key).  Entries are signed and checked with
+its size and modification time, the platform, the C text and the names and
+texts of the headers of the source folder that the file includes, directly
+or through another header (so a change in any of them, generated or not, is
+a new key; a computed ``#include`` brings in every header of the folder).
+The FMI headers are found, and keyed, the same way in FMPy's folder.  Entries are signed and checked with
 :func:`bondgraph.cache.sign_file` / :func:`bondgraph.cache.verify_file`
 (HMAC-SHA256 with the per-user secret): a damaged or planted object is
 compiled again, never linked.  With caching off (``BONDGRAPH_CACHE_DIR=``) or
@@ -28,6 +30,7 @@ from __future__ import annotations
 
 import hashlib
 import os
+import re
 import shutil
 import sys
 import tempfile
@@ -69,6 +72,42 @@ def _folder() -> Path | None:
     return folder
 
 
+_INCLUDE = re.compile(rb'^[ \t]*#[ \t]*include[ \t]*"([^"]+)"', re.M)
+
+
+def _include_dirs(src: Path, flags: Sequence[str]) -> list[Path]:
+    dirs, it = [src], iter(flags)
+    for f in it:
+        d = next(it, None) if f == "-I" else (f[2:] if f.startswith("-I") else None)
+        if d and d != ".":
+            dirs.append(Path(d))
+    return dirs
+
+
+def _included(dirs: Sequence[Path], name: str) -> list[bytes]:
+    """Names and texts of the headers that ``dirs[0]/name`` includes, directly or not.
+
+    Quoted includes are looked up in ``dirs`` (the source folder first, then the
+    ``-I`` folders of the command, as gcc does) and followed; system headers
+    (``<...>``) are not part of the key.  A computed include (``#include MACRO``)
+    makes every header of the source folder part of the key.
+    """
+    src = dirs[0]
+    text = (src / name).read_bytes()
+    if re.search(rb'^[ \t]*#[ \t]*include[ \t]*[^"< \t]', text, re.M):
+        return [p.name.encode() + b"\0" + p.read_bytes() for p in sorted(src.glob("*.h"))]
+    seen: dict[str, bytes] = {}
+    todo = [m.decode("utf-8", "replace") for m in _INCLUDE.findall(text)]
+    while todo:
+        h = todo.pop()
+        if h in seen:
+            continue
+        path = next((d / h for d in dirs if (d / h).is_file()), None)
+        seen[h] = b"" if path is None else path.read_bytes()
+        todo.extend(m.decode("utf-8", "replace") for m in _INCLUDE.findall(seen[h]))
+    return [k.encode() + b"\0" + seen[k] for k in sorted(seen)]
+
+
 def compile_objects(cc: str, flags: Sequence[str], src: Path, c_files: Sequence[str],
                     build: Path, *, jobs: int | None = None,
                     say: Callable[[str], None] = lambda _m: None) -> list[Path]:
@@ -82,15 +121,15 @@ def compile_objects(cc: str, flags: Sequence[str], src: Path, c_files: Sequence[
     from .. import cache
     from .fmu import _compile as _run
 
-    headers = [p.read_bytes() for p in sorted(src.glob("*.h"))]
     cmd = [cc, "-c", *flags]
+    dirs = _include_dirs(src, flags)
     folder = _folder()
     objects: list[Path] = []
     misses: list[tuple[str, Path, Path | None]] = []
     for name in c_files:
         obj = build / (Path(name).stem + ".o")
         objects.append(obj)
-        key = object_key((src / name).read_bytes(), headers, cmd)
+        key = object_key((src / name).read_bytes(), _included(dirs, name), cmd)
         entry = folder / f"{_PREFIX}{key}.o" if folder is not None else None
         if entry is not None and cache.verify_file(entry):
             shutil.copyfile(entry, obj)

@@ -522,7 +522,7 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
         ``overwrite``, C that cannot be generated, missing gcc or FMPy, a
         compile error.
     """
-    from ..codegen.c import generate_c
+    from ..codegen.c import _want_symbolic_jacobian, generate_c
 
     say = progress or (lambda _msg: None)
     out = Path(out_path)
@@ -535,7 +535,10 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
                            tolerance=tolerance, stop_time=stop_time, step_size=step_size)
     say("generating the model C")
     try:
-        source = generate_c(system, model_id=desc.identifier)
+        # the symbolic Jacobian only for small models (as compile_c_model): above that it
+        # multiplies gcc's time by 6 to 10 (issue 9); bg_jacobian is then central differences
+        source = generate_c(system, model_id=desc.identifier,
+                            jacobian=_want_symbolic_jacobian(system))
     except ExportError:
         raise
     except BondGraphError as exc:

@@ -271,7 +271,9 @@ static fmi2Status update_outputs(Inst *c, const char *fn)
     return fmi2OK;
 }
 
-static void invalidate(Inst *c) { c->dx_valid = c->y_valid = 0; }
+/* anything that changes t, x, u or p also drops the derivative that the
+ * Co-Simulation solver carried over from the end of the last step */
+static void invalidate(Inst *c) { c->dx_valid = c->y_valid = 0; c->ode.f0_valid = 0; }
 
 /* callbacks for the integrators: inputs and parameters are held constant */
 static int ode_rhs(void *ctx, double t, const double *x, double *dx)
@@ -464,8 +466,9 @@ fmi2Component fmi2Instantiate(fmi2String instanceName, fmi2Type fmuType,
     c->ode.n = nx;
     c->ode.work = (double *)alloc(c, bg_ode_work_doubles(nx), sizeof(double));
     c->ode.iwork = (int *)alloc(c, (size_t)nx, sizeof(int));
+    c->ode.f0 = (double *)alloc(c, (size_t)nx, sizeof(double));
     if (!c->name || !c->x || !c->u || !c->p || !c->dx || !c->y || !c->xs || !c->work
-        || !c->jac || !c->ode.work || !c->ode.iwork) {
+        || !c->jac || !c->ode.work || !c->ode.iwork || !c->ode.f0) {
         log_error(&tmp, "fmi2Instantiate: out of memory");
         fmi2FreeInstance(c);
         return NULL;
@@ -482,7 +485,7 @@ void fmi2FreeInstance(fmi2Component comp)
     if (!c) return;
     fmi2CallbackFreeMemory fr = c->cb.freeMemory;
     void *blocks[] = {c->name, c->x, c->u, c->p, c->dx, c->y, c->xs, c->work, c->jac,
-                      c->ode.work, c->ode.iwork};
+                      c->ode.work, c->ode.iwork, c->ode.f0};
     for (size_t i = 0; i < sizeof blocks / sizeof blocks[0]; ++i)
         if (blocks[i]) fr(blocks[i]);
     fr(c);
@@ -670,19 +673,30 @@ fmi2Status fmi2SetReal(fmi2Component comp, const fmi2ValueReference vr[], size_t
             return fmi2Error;
         }
     }
+    /* an importer sets every input before every step (FMPy does): setting a
+     * variable to the value it has is no change and keeps what was derived */
+    int changed = 0;
     for (size_t i = 0; i < nvr; ++i) {
         int k;
+        double *slot = NULL;
         switch (real_kind(vr[i], &k)) {
-        case V_STATE: c->x[k] = value[i]; break;
-        case V_INPUT: c->u[k] = value[i]; break;
-        case V_PARAM: c->p[k] = value[i]; break;
-        case V_RTOL: c->rtol = value[i]; break;
-        case V_ATOL: c->atol = value[i]; break;
-        case V_MAX_STEP: c->max_step = value[i]; c->h = 0.0; break;
+        case V_STATE: slot = &c->x[k]; break;
+        case V_INPUT: slot = &c->u[k]; break;
+        case V_PARAM: slot = &c->p[k]; break;
+        case V_RTOL: slot = &c->rtol; break;
+        case V_ATOL: slot = &c->atol; break;
+        case V_MAX_STEP:
+            if (c->max_step != value[i]) c->h = 0.0;
+            slot = &c->max_step;
+            break;
         default: break;
         }
+        if (slot && memcmp(slot, &value[i], sizeof(double)) != 0) {
+            *slot = value[i];
+            changed = 1;
+        }
     }
-    if (nvr) invalidate(c);
+    if (changed) invalidate(c);
     return fmi2OK;
 }
 
@@ -1174,6 +1188,7 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint,
                   c->stop_time);
         return fmi2Error;
     }
+    if (c->t != t0) c->ode.f0_valid = 0;  /* the carried f(t, x) was for c->t */
     c->t = t0;
     if (h == 0.0) {
         c->last_step_status = fmi2OK;
@@ -1203,7 +1218,9 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint,
     memcpy(c->x, c->xs, sizeof(double) * BG_FMU_NX);
     c->t = t1; /* exactly the communication point */
     c->h = s->h;
+    int f0_valid = s->f0_valid;  /* f(t1, x(t1)) with these u and p: kept for the next step */
     invalidate(c);
+    s->f0_valid = f0_valid;
     if (update_outputs(c, "fmi2DoStep") != fmi2OK) {
         c->last_step_status = fmi2Error;
         return fmi2Error;

@@ -131,10 +131,16 @@ int bg_ode_dopri5(bg_ode *s, bg_ode_rhs f, void *ctx,
     double hmax = t1 - t0;
     if (s->max_step > 0.0 && s->max_step < hmax) hmax = s->max_step;
 
-    s->n_rhs++;
-    int rc = classify(s, f(ctx, t0, x, k1), t0, 1);
-    if (rc) return rc;
-    if (!all_finite(n, k1)) { s->t_fail = t0; return BG_ODE_NONFINITE; }
+    int rc, reuse = s->f0 != NULL && s->f0_valid;
+    s->f0_valid = 0;
+    if (reuse) {
+        memcpy(k1, s->f0, (size_t)n * sizeof(double));
+    } else {
+        s->n_rhs++;
+        rc = classify(s, f(ctx, t0, x, k1), t0, 1);
+        if (rc) return rc;
+        if (!all_finite(n, k1)) { s->t_fail = t0; return BG_ODE_NONFINITE; }
+    }
 
     double h = s->h > 0.0 ? s->h : initial_step(s, f, ctx, t0, x, k1, hmax, 5, y, k2);
     h = fmin(h, hmax);
@@ -196,6 +202,10 @@ int bg_ode_dopri5(bg_ode *s, bg_ode_rhs f, void *ctx,
                 /* a shortened final step says little about the next one */
                 s->h = fmax(hnew, fmin(hprop, hmax));
                 if (s->max_step > 0.0) s->h = fmin(s->h, s->max_step);
+                if (s->f0 != NULL) {  /* k1 = f(t1, x(t1)) after the FSAL swap */
+                    memcpy(s->f0, k1, (size_t)n * sizeof(double));
+                    s->f0_valid = 1;
+                }
                 return BG_ODE_OK;
             }
             t += h;
@@ -310,6 +320,7 @@ int bg_ode_rodas4(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
 
     double t = t0, h = s->h;
     int need_point = 1, rejected = 0, soft = 0, rc;
+    s->f0_valid = 0;
     long steps = 0;
 
     for (;;) {

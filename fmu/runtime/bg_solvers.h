@@ -55,6 +55,13 @@ typedef struct {
     /* diagnostics of the last failure */
     int model_status;    /* error code returned by f / jac                   */
     double t_fail;       /* time at which the failure happened               */
+    /* first-same-as-last carried over calls (Dormand-Prince only): when f0 is
+       not NULL, a successful call leaves f(t1, x(t1)) in f0 and sets
+       f0_valid; a call that finds f0_valid set uses f0 as f(t0, x) instead of
+       evaluating it (the caller clears f0_valid whenever t, x, the inputs or
+       the parameters changed in between).  Every call clears it first. */
+    double *f0;          /* n doubles, owned by the caller, or NULL          */
+    int f0_valid;
     /* workspace, owned by the caller */
     double *work;        /* bg_ode_work_doubles(n) doubles                   */
     int *iwork;          /* n ints                                           */
