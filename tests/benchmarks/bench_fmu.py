@@ -12,6 +12,27 @@ Run:  python tests/benchmarks/bench_fmu.py [--repeat N]
   (2, 1, 0.5, 0.2 mN m) from rest for 0.2 s.  The wall time includes FMPy's
   extraction and instantiation (about 10 ms), as an importer sees it.
 
+With ``--robots`` (issue 9) it measures the robots instead:
+``robots/upper_body.bg`` (16 DOF), ``robots/mobile_manipulator.bg`` (18) and
+``robots/assistant.bg`` (56), exported with ``export_fmu`` (build time: cold =
+an empty object cache, then warm = every object reused), and run with
+``fmpy.simulate_fmu`` for ``--stop`` seconds (default 10; Model Exchange
+``--me-stop``, default 2) with FMPy's defaults otherwise: 500 output points,
+the DefaultExperiment tolerance 1e-8, every output recorded.  Two input sets:
+
+* ``free``: wheel torques 0.5 N m, every joint torque 0.01 N m.  The arms are
+  not held against gravity, so they fall and swing (chaotically: the final
+  pose depends on the tolerance).
+* ``held``: the joint torques that hold the robot at rest in its initial pose
+  (solved from the FMU's own derivatives: der(v) is affine in tau) plus
+  0.01 N m each, wheel torques 0.5 N m: the arms stay near their pose while
+  the platform drives.
+
+Real-time factor = simulated seconds / wall seconds of the whole call
+(extraction, instantiation, FMPy's loop); the CPU time of the process is
+printed beside it, since the machine is shared.  ``--fmu-dir`` reuses FMUs
+exported before (``<name>.fmu``) and skips the builds.
+
 These are measurements, not tests: the machines are shared and noisy.
 """
 from __future__ import annotations
@@ -62,10 +83,124 @@ def best(fn, repeat: int) -> tuple[float, object]:
     return min(times), out
 
 
+ROBOTS = (("upper_body", 16), ("mobile_manipulator", 18), ("assistant", 56))
+
+
+def holding_torques(path: str, names: list[str]) -> dict[str, float]:
+    """Joint torques with der(v) = 0 at the initial state (wheel torques 0), by least squares."""
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Model
+
+    md = read_model_description(path)
+    unzip = extract(path)
+    fmu = FMU2Model(guid=md.guid, unzipDirectory=unzip,
+                    modelIdentifier=md.modelExchange.modelIdentifier, instanceName="hold")
+    fmu.instantiate()
+    fmu.setupExperiment(startTime=0.0)
+    fmu.enterInitializationMode()
+    fmu.exitInitializationMode()
+    fmu.enterContinuousTimeMode()
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    dvr = [d.variable.valueReference for d in md.derivatives]
+    joints = [n for n in names if not n.startswith("tau_wheel")]
+
+    def der(tau):
+        fmu.setReal([vr[n] for n in names], [tau.get(n, 0.0) for n in names])
+        return np.array(fmu.getReal(dvr))
+
+    f0 = der({})
+    cols = [der({n: 1.0}) - f0 for n in joints]
+    fmu.terminate()
+    fmu.freeInstance()
+    tau, *_ = np.linalg.lstsq(np.array(cols).T, -f0, rcond=None)
+    return dict(zip(joints, tau))
+
+
+def robot_inputs(path: str, names: list[str], case: str) -> dict[str, float]:
+    base = holding_torques(path, names) if case == "held" else {}
+    return {n: 0.5 if n.startswith("tau_wheel") else base.get(n, 0.0) + 0.01 for n in names}
+
+
+def run_robot(path: str, names: list[str], values: dict[str, float], fmi_type: str, stop: float,
+              start_values=None) -> tuple[float, float, object]:
+    table = inputs(names, [values[n] for n in names], stop)
+    w0, c0 = time.perf_counter(), time.process_time()
+    res = simulate_fmu(path, fmi_type=fmi_type, stop_time=stop, input=table,
+                       start_values=start_values or {})
+    return time.perf_counter() - w0, time.process_time() - c0, res
+
+
+def main_robots(args) -> None:
+    import os
+
+    from bondgraph.lang import load_model
+
+    print(f"# bondgraph robot FMUs, {time.strftime('%Y-%m-%d %H:%M')} UTC, {platform.platform()}, "
+          f"{os.cpu_count()} CPUs, load average {' '.join(f'{x:.1f}' for x in os.getloadavg())}")
+    rows = []
+    with tempfile.TemporaryDirectory() as tmp:
+        for name, dof in ROBOTS:
+            if args.only and name not in args.only:
+                continue
+            build = ""
+            if args.fmu_dir:
+                path = str(Path(args.fmu_dir) / f"{name}.fmu")
+                names = None
+            else:
+                system = compile_model(load_model(REPO / "robots" / f"{name}.bg"))
+                path = str(Path(tmp) / f"{name}.fmu")
+                old = os.environ.get("BONDGRAPH_CACHE_DIR")
+                os.environ["BONDGRAPH_CACHE_DIR"] = str(Path(tmp) / "cache")
+                try:
+                    times = []
+                    for _ in range(2):  # cold (empty object cache), then warm
+                        w0 = time.perf_counter()
+                        export_fmu(system, path, overwrite=True)
+                        times.append(time.perf_counter() - w0)
+                finally:
+                    if old is None:
+                        del os.environ["BONDGRAPH_CACHE_DIR"]
+                    else:
+                        os.environ["BONDGRAPH_CACHE_DIR"] = old
+                build = f"{times[0]:.1f} / {times[1]:.1f}"
+            from fmpy import read_model_description
+
+            md = read_model_description(path)
+            names = [v.name for v in md.modelVariables if v.causality == "input"]
+            nx = len(md.derivatives)
+            for case in ("free", "held"):
+                values = robot_inputs(path, names, case)
+                figs = []
+                for label, fmi_type, stop, sv in (
+                        ("CS", "CoSimulation", args.stop, None),
+                        ("CS rtol 1e-6", "CoSimulation", args.stop, {"_rtol": 1e-6}),
+                        ("ME", "ModelExchange", args.me_stop, None)):
+                    wall, cpu, res = run_robot(path, names, values, fmi_type, stop, sv)
+                    steps = int(res["_n_steps"][-1]) if "_n_steps" in (res.dtype.names or ()) else None
+                    figs.append((label, stop / wall, stop / cpu, steps))
+                rows.append((name, dof, nx, build, case, figs))
+                print(name, case, figs, flush=True)
+    print()
+    print("| robot | DOF | states | build cold / warm (s) | inputs | "
+          "CS: RTF wall (CPU) | CS rtol 1e-6: RTF wall (CPU) | ME: RTF wall (CPU) |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
+    for name, dof, nx, build, case, figs in rows:
+        cells = [f"{w:.3g} ({c:.3g})" for _label, w, c, _s in figs]
+        print(f"| {name} | {dof} | {nx} | {build or '-'} | {case} | " + " | ".join(cells) + " |")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=3, help="runs per figure, best kept (default 3)")
+    ap.add_argument("--robots", action="store_true", help="the robots of issue 9 instead")
+    ap.add_argument("--only", nargs="*", help="with --robots: these robots only (upper_body ...)")
+    ap.add_argument("--fmu-dir", help="with --robots: use <dir>/<robot>.fmu, do not build")
+    ap.add_argument("--stop", type=float, default=10.0, help="with --robots: CS run [s] (10)")
+    ap.add_argument("--me-stop", type=float, default=2.0, help="with --robots: ME run [s] (2)")
     args = ap.parse_args()
+    if args.robots:
+        main_robots(args)
+        return
     print(f"# bondgraph FMU benchmarks, {time.strftime('%Y-%m-%d')}, {platform.platform()}, "
           f"{platform.processor() or platform.machine()}, Python {platform.python_version()}")
     cases = [
