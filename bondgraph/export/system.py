@@ -65,6 +65,12 @@ SOLVERS = {"dopri5": SOLVER_DORMAND_PRINCE, "rodas4": SOLVER_ROSENBROCK}
 #: 1e-5 that issue 8.7 asks of an importer with a margin of about 6.
 DEFAULT_TOLERANCE = 1e-8
 
+#: Largest number of states for which the FMU's ``bg_jacobian`` is the symbolic
+#: Jacobian (also: algebraic blocks of at most 16 unknowns); larger models get
+#: central differences.  The 16-DOF upper body (32 states) took 51 s of gcc CPU
+#: with it and 8 s without (issue 9); under load its FMU build hit the 600 s limit.
+FMU_SYMBOLIC_JACOBIAN_STATES = 16
+
 #: Output points of the default ``DefaultExperiment`` step (``(stop - start) /
 #: 500``, the default output interval of ``bondgraph simulate``).
 OUTPUT_POINTS = 500
@@ -535,10 +541,11 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
                            tolerance=tolerance, stop_time=stop_time, step_size=step_size)
     say("generating the model C")
     try:
-        # the symbolic Jacobian only for small models (as compile_c_model): above that it
-        # multiplies gcc's time by 6 to 10 (issue 9); bg_jacobian is then central differences
+        # the symbolic Jacobian only for small models: above that it multiplies gcc's
+        # time by 6 to 10 (issue 9); bg_jacobian is then central differences
         source = generate_c(system, model_id=desc.identifier,
-                            jacobian=_want_symbolic_jacobian(system))
+                            jacobian=len(system.states) <= FMU_SYMBOLIC_JACOBIAN_STATES
+                            and _want_symbolic_jacobian(system))
     except ExportError:
         raise
     except BondGraphError as exc:
