@@ -125,7 +125,12 @@ def run_robot(path: str, names: list[str], values: dict[str, float], fmi_type: s
               start_values=None) -> tuple[float, float, object]:
     table = inputs(names, [values[n] for n in names], stop)
     w0, c0 = time.perf_counter(), time.process_time()
-    res = simulate_fmu(path, fmi_type=fmi_type, stop_time=stop, input=table,
+    from fmpy import read_model_description
+
+    outs = [v.name for v in read_model_description(path).modelVariables if v.causality == "output"]
+    if fmi_type == "CoSimulation":
+        outs.append("_n_steps")  # accepted internal steps
+    res = simulate_fmu(path, fmi_type=fmi_type, stop_time=stop, input=table, output=outs,
                        start_values=start_values or {})
     return time.perf_counter() - w0, time.process_time() - c0, res
 
@@ -168,7 +173,7 @@ def main_robots(args) -> None:
             md = read_model_description(path)
             names = [v.name for v in md.modelVariables if v.causality == "input"]
             nx = len(md.derivatives)
-            for case in ("free", "held"):
+            for case in args.cases:
                 values = robot_inputs(path, names, case)
                 figs = []
                 for label, fmi_type, stop, sv in (
@@ -177,7 +182,7 @@ def main_robots(args) -> None:
                         ("ME", "ModelExchange", args.me_stop, None)):
                     wall, cpu, res = run_robot(path, names, values, fmi_type, stop, sv)
                     steps = int(res["_n_steps"][-1]) if "_n_steps" in (res.dtype.names or ()) else None
-                    figs.append((label, stop / wall, stop / cpu, steps))
+                    figs.append((label, round(stop / wall, 3), round(stop / cpu, 3), steps))
                 rows.append((name, dof, nx, build, case, figs))
                 print(name, case, figs, flush=True)
     print()
@@ -195,6 +200,7 @@ def main() -> None:
     ap.add_argument("--robots", action="store_true", help="the robots of issue 9 instead")
     ap.add_argument("--only", nargs="*", help="with --robots: these robots only (upper_body ...)")
     ap.add_argument("--fmu-dir", help="with --robots: use <dir>/<robot>.fmu, do not build")
+    ap.add_argument("--cases", nargs="*", default=["free", "held"], help="with --robots: input sets")
     ap.add_argument("--stop", type=float, default=10.0, help="with --robots: CS run [s] (10)")
     ap.add_argument("--me-stop", type=float, default=2.0, help="with --robots: ME run [s] (2)")
     args = ap.parse_args()
