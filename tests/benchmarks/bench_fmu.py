@@ -124,12 +124,12 @@ def robot_inputs(path: str, names: list[str], case: str) -> dict[str, float]:
 def run_robot(path: str, names: list[str], values: dict[str, float], fmi_type: str, stop: float,
               start_values=None) -> tuple[float, float, object]:
     table = inputs(names, [values[n] for n in names], stop)
-    w0, c0 = time.perf_counter(), time.process_time()
     from fmpy import read_model_description
 
     outs = [v.name for v in read_model_description(path).modelVariables if v.causality == "output"]
     if fmi_type == "CoSimulation":
         outs.append("_n_steps")  # accepted internal steps
+    w0, c0 = time.perf_counter(), time.process_time()
     res = simulate_fmu(path, fmi_type=fmi_type, stop_time=stop, input=table, output=outs,
                        start_values=start_values or {})
     return time.perf_counter() - w0, time.process_time() - c0, res
