@@ -12,13 +12,15 @@
   Tolerances, from the solver tolerances:
     - Co-Simulation runs the embedded Dormand-Prince at the DefaultExperiment
       tolerance (rtol 1e-8, atol 1e-9, error per step <= 1 in the RMS norm of
-      ``err / (atol + rtol |x|)``).  Over the ~600 steps of the run the local
-      errors add up to at most a few hundred times rtol in the worst
-      component; 1e-5 leaves a margin of ~3 over that bound (the arms swing
-      under gravity, so errors also grow with the motion).
+      ``err / (atol + rtol |x|)``).  Over the ~250 steps of the run the local
+      errors add up to at most ~100 rtol in the worst component (RMS norm:
+      one component may carry sqrt(39) times the mean), so 1e-6.  Seen:
+      5.0e-8 (worst output, an angular velocity of the right wrist), median
+      5.2e-9.
     - Model Exchange runs FMPy's CVode at the DefaultExperiment tolerance 1e-8
       (atol = rtol * nominal); ``docs/fmu.md`` records CVode at 10 to 100 times
-      less accurate than its rtol on the robots of issue 8, so 1e-5 as well.
+      less accurate than its rtol, so 1e-5.  Seen: 8.1e-7, median 1.7e-7.
+    The reference against itself at rtol 1e-12: 9.3e-11.
   Both FMUs pass ``fmpy.validation.validate_fmu``.  The build costs about 20 s
   of CPU (gcc on 26 k lines of model C) and the reference another compile, so
   these tests are marked slow.
@@ -46,7 +48,8 @@ ROBOT = REPO / "robots" / "mobile_manipulator.bg"
 MOTOR = REPO / "robots" / "dc_motor.bg"
 STOP, STEP = 0.5, 0.01
 WHEEL, JOINT = 0.5, 0.01  # N m
-AGREEMENT = 1e-5
+AGREEMENT = 1e-5  # DC motor (as tests/test_fmu_defaults.py)
+ROBOT_AGREEMENT = {"CoSimulation": 1e-6, "ModelExchange": 1e-5}  # see the module docstring
 
 
 def _need_tools():
@@ -109,7 +112,7 @@ def test_robot_fmu_agrees_with_simulate(robot, fmi_type):
     assert np.allclose(res["time"], ref.time, rtol=0, atol=1e-12)
     errors = _errors(res, ref, system.output_names)
     worst = max(errors, key=errors.get)
-    assert errors[worst] < AGREEMENT, (worst, errors[worst])
+    assert errors[worst] < ROBOT_AGREEMENT[fmi_type], (worst, errors[worst])
     # the run is not trivial: the platform moved and the arms swung
     assert abs(ref["x_c"][-1]) > 1e-3 and max(abs(ref[f"q_r{i}"][-1]) for i in range(1, 8)) > 1e-2
 
