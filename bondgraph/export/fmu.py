@@ -355,7 +355,8 @@ def build_fmu(model_c_source: str, description: FmuDescription, out_path: str | 
         library = bin_dir / (d.identifier + suffix)
         say(f"compiling {d.identifier}{suffix} with {compiler}")
         from .objcache import compile_objects  # objects are cached (bondgraph.cache, HMAC-checked)
-        objects = compile_objects(cc, ["-fPIC", "-O2", "-I.", "-I", str(fmi_include), *extra_cflags],
+        objects = compile_objects(cc, ["-fPIC", "-O2", "-Werror=implicit-function-declaration", "-I.", "-I", str(fmi_include),
+                                       *extra_cflags],
                                   src, c_files, Path(tmp), say=say)
         _compile([cc, "-shared", *extra_cflags, *[str(o) for o in objects], "-o", str(library), "-lm"], Path(tmp))
         if check_model:
