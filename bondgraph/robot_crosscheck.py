@@ -119,7 +119,7 @@ class FixedBaseReference:
     def __init__(self, model):
         self.model = model
         self.coordinate_names = list(model.joint_names)
-        self.velocity_names = list(model.joint_names)
+        self.velocity_names = [velocity_output_name(n) for n in model.joint_names]
         self.input_names = ["tau_" + n[2:] if n.startswith("q_") else "tau_" + n for n in model.joint_names]
         self.n = model.n
 
@@ -174,7 +174,7 @@ ROBOTS = {
 
 
 def load_reference(spec: RobotSpec, path: str | Path | None = None):
-    """The reference model of a robot: ``MobileManipulator.from_robot`` (issue 11's reference).
+    """The reference model of a robot: ``MobileManipulator.from_robot(path, platform=, hands=, head=)``.
 
     The fixed-base upper body falls back to :class:`FixedBaseReference` when
     ``bondgraph.reference.mobile`` is not available.
@@ -318,7 +318,20 @@ class TorquePath:
         return self._last[1]
 
     def input_functions(self, names: Sequence[str]) -> dict:
-        return {n: (lambda t, k=k: float(self(t)[k])) for k, n in enumerate(names)}
+        """One smooth input callable per name (``breakpoints = ()``: no restarts, no probing)."""
+        return {n: _Component(self, k) for k, n in enumerate(names)}
+
+
+class _Component:
+    """Input k of a :class:`TorquePath`; smooth, so it declares no breakpoints."""
+
+    breakpoints = ()
+
+    def __init__(self, path: TorquePath, k: int):
+        self.path, self.k = path, k
+
+    def __call__(self, t: float) -> float:
+        return float(self.path(t)[self.k])
 
 
 # ------------------------------------------------------------------ state maps
@@ -343,14 +356,24 @@ class RobotMap:
         self.reduced_names = [n for n in self.coordinate_names if n not in POSE]
         outs = system.output_names
         self.q_out = [self._output(output_name(n)) for n in self.coordinate_names]
-        self.v_out = [self._output(velocity_output_name(n)) for n in self.reduced_names]
+        #: the outputs of zeta: the reference's velocity names (omega_r, omega_l, w_w1 ...)
+        self.velocity_names = list(getattr(ref, "velocity_names", None)
+                                   or [velocity_output_name(n) for n in self.reduced_names])
+        self.v_out = [self._output(n) for n in self.velocity_names]
         missing = [n for n in ref.input_names if n not in system.input_names]
         if missing:
             raise SimulationError(f"the robot model has no input(s) {', '.join(missing)}")
         self.tau_idx = [system.input_names.index(n) for n in ref.input_names]
         self._u0 = np.zeros(self.nu)
-        self.q_idx = [self._state_of(k) for k in self.q_out]
-        self.v_idx = [self._state_of(k) for k in self.v_out]
+        # outputs at 0, e_k and 2 e_k for every state k: a coordinate or velocity output that is
+        # s * x_k (linear in that one state) maps onto x_k with the scale s
+        y0 = self._y(np.zeros(self.nx))
+        y1 = np.array([self._y(e) for e in np.eye(self.nx)]) - y0
+        y2 = np.array([self._y(2 * e) for e in np.eye(self.nx)]) - y0
+        self.q_idx, self.q_scale = zip(*[self._state_of(k, y0, y1, y2) for k in self.q_out])
+        self.v_idx, self.v_scale = zip(*[self._state_of(k, y0, y1, y2) for k in self.v_out])
+        self.q_idx, self.v_idx = list(self.q_idx), list(self.v_idx)
+        self.q_scale, self.v_scale = np.array(self.q_scale), np.array(self.v_scale)
         known = {i for i in self.q_idx + self.v_idx if i is not None}
         self.free = [i for i in range(self.nx) if i not in known]
         self.unmatched = [k for k, i in zip(self.q_out + self.v_out, self.q_idx + self.v_idx) if i is None]
@@ -360,6 +383,8 @@ class RobotMap:
                                   f"are not outputs, but {len(self.unmatched)} outputs ({', '.join(names)}) "
                                   f"are not states")
         self.direct_velocities = all(i is not None for i in self.v_idx)
+        #: the velocity states are the reduced velocities themselves (scale 1)
+        self.velocity_states = self.direct_velocities and bool(np.all(self.v_scale == 1.0))
 
     def _output(self, name: str) -> int:
         if name not in self.system.output_names:
@@ -369,25 +394,26 @@ class RobotMap:
     def _y(self, x, u=None) -> np.ndarray:
         return np.asarray(self.model.outputs(0.0, x, self._u0 if u is None else u, self.p))
 
-    def _state_of(self, k_out: int):
-        x0 = np.zeros(self.nx)
-        y0 = self._y(x0)[k_out]
-        hits = []
-        for k in range(self.nx):
-            e = np.zeros(self.nx)
-            e[k] = 1.0
-            if abs(self._y(e)[k_out] - y0 - 1.0) < 1e-12 and abs(self._y(2 * e)[k_out] - y0 - 2.0) < 1e-12:
-                hits.append(k)
-        return hits[0] if len(hits) == 1 else None
+    def _state_of(self, k_out: int, y0, y1, y2):
+        """(k, s) if output k_out = s * x_k + const, linear in x_k alone; (None, None) otherwise."""
+        col1, col2 = y1[:, k_out], y2[:, k_out]
+        moved = np.flatnonzero(np.abs(col1) > 1e-14)
+        if len(moved) != 1:
+            return None, None
+        k = int(moved[0])
+        s = float(col1[k])
+        if abs(col2[k] - 2 * s) > 1e-12 * abs(s):
+            return None, None
+        return k, s
 
     def state(self, q, zeta) -> np.ndarray:
         x = np.zeros(self.nx)
-        for i, v in zip(self.q_idx, q):
+        for i, s, v in zip(self.q_idx, self.q_scale, q):
             if i is not None:
-                x[i] = v
-        for i, v in zip(self.v_idx, zeta):
+                x[i] = v / s
+        for i, s, v in zip(self.v_idx, self.v_scale, zeta):
             if i is not None:
-                x[i] = v
+                x[i] = v / s
         if self.free:
             target = np.concatenate((np.asarray(q, float), np.asarray(zeta, float)))
             want = np.array([target[j] for j, i in enumerate(self.q_idx + self.v_idx) if i is None])
@@ -421,18 +447,28 @@ class RobotMap:
         u = self.inputs(tau)
         dx = np.asarray(self.model.derivatives(0.0, x, u, self.p))
         if self.direct_velocities:
-            return dx[self.v_idx]
+            return dx[self.v_idx] * self.v_scale
         h = 1e-7 / max(float(np.max(np.abs(dx))), 1e-300)
         return (self._y(x + h * dx, u)[self.v_out] - self._y(x - h * dx, u)[self.v_out]) / (2 * h)
 
-    def velocity_block(self, q) -> np.ndarray | None:
-        """The mass matrix of the implicit form on the velocity states (None if they are not zeta)."""
-        if not self.direct_velocities:
-            return None
-        from .simulate import mass_matrix
+    def velocity_block(self, q) -> np.ndarray:
+        """The model's reduced mass matrix at q (zeta = 0).
 
-        M, _f = mass_matrix(self.system, self.state(q, np.zeros(len(self.reduced_names))), self._u0, 0.0)
-        return M[np.ix_(self.v_idx, self.v_idx)]
+        When the velocity states are the reduced velocities themselves it is
+        their block of the implicit form ``M(x) der(x) = f``; otherwise (e.g.
+        wheel momenta as states) it is the inverse of the exact response of
+        zeta' to unit torques (zeta' is affine in tau, ``E_bar = I``).
+        """
+        nz = len(self.reduced_names)
+        if self.velocity_states:
+            from .simulate import mass_matrix
+
+            M, _f = mass_matrix(self.system, self.state(q, np.zeros(nz)), self._u0, 0.0)
+            return M[np.ix_(self.v_idx, self.v_idx)]
+        zero = np.zeros(nz)
+        a0 = self.zeta_dot(q, zero, zero)
+        Minv = np.column_stack([self.zeta_dot(q, zero, e) - a0 for e in np.eye(nz)])
+        return np.linalg.inv(Minv)
 
 
 # ------------------------------------------------------------------ experiments
@@ -447,7 +483,7 @@ class RobotCrosscheckReport:
 
 def pointwise(rmap: RobotMap, n_points: int = 1000, seed: int = 0, tau_scale: float = 20.0,
               n_mass: int = 50) -> dict:
-    """Max relative differences of zeta' (and M_bar) between model and reference at random states.
+    """Max relative differences of zeta' and M_bar between model and reference at random states.
 
     q: joint angles uniform in [-pi, pi], pose and wheel angles uniform in
     [-pi, pi] too; zeta uniform in [-2, 2]; tau uniform in [-tau_scale, tau_scale].
@@ -465,14 +501,11 @@ def pointwise(rmap: RobotMap, n_points: int = 1000, seed: int = 0, tau_scale: fl
         worst_a = max(worst_a, float(np.max(np.abs(a - a_ref)) / max(np.max(np.abs(a_ref)), 1e-300)))
         if k < n_mass:
             M = rmap.velocity_block(q)
-            if M is not None:
-                M_ref = np.asarray(ref.reduced_mass_matrix(q))
-                worst_m = max(worst_m, float(np.max(np.abs(M - M_ref)) / np.max(np.abs(M_ref))))
-    out = {"zeta_dot_rel": worst_a, "points": n_points}
-    if rmap.direct_velocities:
-        out["mass_matrix_rel"] = worst_m
-        out["mass_points"] = min(n_points, n_mass)
-    return out
+            M_ref = np.asarray(ref.reduced_mass_matrix(q))
+            worst_m = max(worst_m, float(np.max(np.abs(M - M_ref)) / np.max(np.abs(M_ref))))
+    return {"zeta_dot_rel": worst_a, "mass_matrix_rel": worst_m, "points": n_points,
+            "mass_points": min(n_points, n_mass),
+            "mass_matrix_from": "implicit form" if rmap.velocity_states else "torque response"}
 
 
 def _linearisation(rmap: RobotMap, x, u, eps: float = 1e-6) -> np.ndarray:
@@ -488,7 +521,7 @@ def _linearisation(rmap: RobotMap, x, u, eps: float = 1e-6) -> np.ndarray:
     return A
 
 
-def path_stability(rmap: RobotMap, traj: Fig341Trajectory, stop: float, n_times: int = 41,
+def path_stability(rmap: RobotMap, traj: Fig341Trajectory, stop: float, n_times: int = 101,
                    torques: Callable[[float], np.ndarray] | None = None) -> dict:
     """How unstable the open-loop path is.
 
@@ -531,7 +564,7 @@ def _coordinates(res: SimulationResult, rmap: RobotMap) -> np.ndarray:
 
 
 def _velocities(res: SimulationResult, rmap: RobotMap) -> np.ndarray:
-    return np.column_stack([res[velocity_output_name(n)] for n in rmap.reduced_names])
+    return np.column_stack([res[n] for n in rmap.velocity_names])
 
 
 def open_loop(rmap: RobotMap, traj: Fig341Trajectory, stop: float, *, step: float | None = None,
@@ -556,9 +589,12 @@ def closed_loop(rmap: RobotMap, traj: Fig341Trajectory, stop: float = 10.0, *, k
                 backend: str = "auto") -> dict:
     """Computed torque (3.106): ``M_bar (zeta_d' + kv e' + kp e) + C_bar zeta + F_bar = E_bar tau``.
 
-    The controller evaluates the reference's inverse dynamics at the measured
-    (q, zeta) with the commanded acceleration; e = r_d - r (wheel and joint
-    angles), e' = zeta_d - zeta.  The bond-graph robot is the plant.
+    The controller is the reference's ``computed_torque`` (its inverse
+    dynamics at the measured (q, zeta) with the commanded acceleration); e =
+    r_d - r (wheel and joint angles), e' = zeta_d - zeta.  The bond-graph
+    robot is the plant.  The default solver is LSODA (Adams, about one
+    controller call per step: 1530 calls for the 18-DOF robot over 10 s,
+    against about 50 000 with DOP853 at the same tolerance).
     """
     ref = rmap.ref
     names = ref.input_names
@@ -566,7 +602,11 @@ def closed_loop(rmap: RobotMap, traj: Fig341Trajectory, stop: float = 10.0, *, k
         [rmap.system.output_names[k] for k in rmap.v_out]
     calls = [0]
 
+    own = getattr(ref, "computed_torque", None)
+
     def law(t, q, zeta):
+        if own is not None:  # the reference's (3.106), e against its reduced positions
+            return np.asarray(own(q, zeta, traj.reduced(t), traj.zeta(t), traj.zeta_dot(t), kp, kv), dtype=float)
         e = traj.reduced(t) - traj.reduced_of(q)
         e_dot = traj.zeta(t) - zeta
         return np.asarray(ref.inverse_dynamics(q, zeta, traj.zeta_dot(t) + kv * e_dot + kp * e), dtype=float)
@@ -577,7 +617,7 @@ def closed_loop(rmap: RobotMap, traj: Fig341Trajectory, stop: float = 10.0, *, k
         zeta = np.array([y[k] for k in v_out])
         return dict(zip(names, law(t, q, zeta)))
 
-    opts = options or SolverOptions("DOP853", 1e-12, 1e-14)
+    opts = options or SolverOptions("LSODA", 1e-12, 1e-12)
     t0 = time.perf_counter()
     res = simulate(rmap.system, stop, step=step or stop / 200, controller=controller, options=opts,
                    backend=backend)
@@ -591,11 +631,14 @@ def closed_loop(rmap: RobotMap, traj: Fig341Trajectory, stop: float = 10.0, *, k
             "tau": tau, "wall": wall, "controller_calls": calls[0], "kp": kp, "kv": kv}
 
 
-def open_loop_horizon(stability: dict, error_budget: float = 1e-6, local_error: float = 1e-10) -> float:
+def open_loop_horizon(stability: dict, error_budget: float = 1e-6, local_error: float = 1e-15) -> float:
     """The longest time over which ``growth(t) * local_error`` stays below ``error_budget / 10``.
 
-    ``local_error`` is the size of the errors the integrator and the torque fit
-    inject (relative 1e-12 of states of order 1e2); the factor 10 is margin.
+    ``local_error`` is the size of the errors a double-precision run cannot
+    avoid (rounding of states of order 1, a few ulp); the factor 10 is margin.
+    With the defaults the horizon ends where ``||Phi(t)||`` passes 1e8: later
+    than that, even an exact model computed in double precision leaves the path
+    by more than the budget, so open-loop tracking says nothing about the model.
     """
     ts, g = stability["times"], stability["growth"]
     ok = g * local_error <= error_budget / 10
@@ -605,8 +648,13 @@ def open_loop_horizon(stability: dict, error_budget: float = 1e-6, local_error: 
 
 def crosscheck_robot(system: EquationSystem, ref, *, n_points: int = 1000, backend: str = "auto",
                      open_stop: float | None = None, closed_stop: float = 10.0, closed: bool = True,
+                     stability_stop: float = 10.0,
                      progress: Callable[[str], None] | None = None) -> RobotCrosscheckReport:
-    """Every experiment on one robot, with the figures."""
+    """Every experiment on one robot, with the figures.
+
+    The open-loop horizon is :func:`open_loop_horizon` of :func:`path_stability`
+    over [0, stability_stop] unless ``open_stop`` is given.
+    """
     rep = RobotCrosscheckReport()
     say = progress or (lambda s: None)
     rmap = RobotMap(system, ref, backend)
@@ -614,11 +662,12 @@ def crosscheck_robot(system: EquationSystem, ref, *, n_points: int = 1000, backe
     if n_points:
         say(f"pointwise reduced dynamics at {n_points} random states")
         rep.figures.update({f"pointwise {k}": v for k, v in pointwise(rmap, n_points).items()})
-    say("linearised dynamics along the desired path, 0-10 s")
-    stab = path_stability(rmap, traj, closed_stop)
+    say(f"linearised dynamics along the desired path, 0-{stability_stop:g} s")
+    stab = path_stability(rmap, traj, stability_stop)
     rep.figures["open-loop path: largest real eigenvalue [1/s]"] = stab["max_real_eigenvalue"]
     rep.figures["open-loop path: at t [s]"] = stab["at"]
     horizon = open_stop if open_stop is not None else open_loop_horizon(stab)
+    rep.figures["open-loop path: ||Phi(horizon)||"] = float(np.interp(horizon, stab["times"], stab["growth"]))
     rep.figures["open-loop horizon [s]"] = horizon
     rep.results["stability"] = stab
     if horizon > 0:
