@@ -777,6 +777,11 @@ def cmd_export_fmu(args, progress: Progress) -> int:
 def cmd_crosscheck(args, progress: Progress) -> int:
     from .resources import robots_dir
 
+    if args.robot != "finger":
+        from .robot_crosscheck import cli_crosscheck
+
+        return cli_crosscheck(args, progress, load=_load, compile_=_compile, output_path=_output_path,
+                              backend=_backend_name(args.backend), error=CliError)
     path = args.file or str(robots_dir() / "finger.bg")
     if not Path(path).exists():
         raise CliError(f"{path}: no such file (give the chain model as FILE)")
@@ -814,6 +819,9 @@ def cmd_crosscheck(args, progress: Progress) -> int:
 
 
 # ------------------------------------------------------------------- parser
+#: ``crosscheck --robot`` names (bondgraph.robot_crosscheck.ROBOTS, plus the finger)
+CROSSCHECK_ROBOTS = ("finger", "upper_body", "mobile_manipulator", "mobile_manipulator_hands", "assistant")
+
 class _Formatter(argparse.RawDescriptionHelpFormatter):
     """Keeps the layout of examples and epilogs; descriptions are pre-wrapped by :func:`_wrap`."""
 
@@ -943,6 +951,9 @@ def build_parser() -> argparse.ArgumentParser:
         epilog=EPILOG, formatter_class=_Formatter, parents=[common])
     p.add_argument("file", metavar="FILE", nargs="?", help="the chain model (default: the bundled finger.bg)")
     p.add_argument("--top", metavar="NAME", help="the model to use when FILE defines several")
+    p.add_argument("--robot", choices=CROSSCHECK_ROBOTS, default="finger",
+                   help="the robot to check (default finger); the others run the Fig 3.41 experiment "
+                        "against the mobile-manipulator reference (docs/cli.md)")
     p.add_argument("--reference", metavar="JSON", help="parameter file of the reference (default: finger.json)")
     p.add_argument("--flow", metavar="FILE", nargs="?", const="",
                    help="also check a flow-driven variant of the chain (default: the bundled finger_flow.bg)")

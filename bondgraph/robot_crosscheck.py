@@ -664,9 +664,12 @@ def crosscheck_robot(system: EquationSystem, ref, *, n_points: int = 1000, backe
         rep.figures.update({f"pointwise {k}": v for k, v in pointwise(rmap, n_points).items()})
     say(f"linearised dynamics along the desired path, 0-{stability_stop:g} s")
     stab = path_stability(rmap, traj, stability_stop)
-    rep.figures["open-loop path: largest real eigenvalue [1/s]"] = stab["max_real_eigenvalue"]
-    rep.figures["open-loop path: at t [s]"] = stab["at"]
+    rep.figures[f"open-loop path: largest real eigenvalue on [0, {stability_stop:g} s] [1/s]"] = \
+        stab["max_real_eigenvalue"]
+    rep.figures["open-loop path: ... at t [s]"] = stab["at"]
     horizon = open_stop if open_stop is not None else open_loop_horizon(stab)
+    on = stab["times"] <= horizon + 1e-12
+    rep.figures["open-loop path: largest real eigenvalue on [0, horizon] [1/s]"] = float(np.max(stab["eigenvalue"][on]))
     rep.figures["open-loop path: ||Phi(horizon)||"] = float(np.interp(horizon, stab["times"], stab["growth"]))
     rep.figures["open-loop horizon [s]"] = horizon
     rep.results["stability"] = stab
@@ -685,3 +688,41 @@ def crosscheck_robot(system: EquationSystem, ref, *, n_points: int = 1000, backe
     rep.results["map"] = rmap
     rep.results["trajectory"] = traj
     return rep
+
+
+# ------------------------------------------------------------------ CLI
+def cli_crosscheck(args, progress, *, load, compile_, output_path, backend: str, error) -> int:
+    """``bondgraph crosscheck --robot NAME [FILE]``: the experiments of :func:`crosscheck_robot`.
+
+    ``load``, ``compile_``, ``output_path`` and ``error`` are the CLI's own
+    helpers (located model errors, checked output names, usage errors).
+    """
+    from .resources import robots_dir
+
+    spec = ROBOTS[args.robot]
+    for flag, given in (("--flow", args.flow is not None), ("--efforts", bool(args.efforts))):
+        if given:
+            raise error(f"{flag} applies to the finger only, not to --robot {args.robot}", 2)
+    path = args.file or str(robots_dir() / spec.file)
+    if not Path(path).exists():
+        raise error(f"{path}: no such file (give the robot model as FILE)")
+    sources = [path] + ([args.reference] if args.reference else [])
+    out = (output_path(args.plot, sources, "--plot", (".png", ".svg", ".pdf"))
+           if args.plot is not None else None)
+    system = compile_(load(path, progress, top=args.top), progress)
+    with progress.step("loading the Lagrange reference"):
+        ref = load_reference(spec, args.reference)
+    rep = crosscheck_robot(system, ref, n_points=args.points, backend=backend, closed=not args.no_closed_loop,
+                           progress=None if progress.quiet else progress.note)
+    print(f"crosscheck of '{system.name}' ({Path(path).name}, {len(ref.input_names)} DOF) against the "
+          f"Lagrange reference (thesis 3.2.7.2, Fig 3.41):")
+    for line in rep.lines():
+        print(f"  {line}")
+    if out is not None:
+        from .robot_plots import plot_reference_model_error
+
+        key = "closed_loop" if "closed_loop" in rep.results else "open_loop"
+        plot_reference_model_error(rep.results[key], rep.results["map"], path=out,
+                                   title=f"{system.name}: {key.replace('_', ' ')} (cf. thesis Fig 3.41)")
+        progress.note(f"wrote {out}")
+    return 0

@@ -109,14 +109,33 @@ def _reference_jacobian(ref, traj, t, h=1e-6):
     return J
 
 
+def _state_transform(rmap):
+    """T with x_model = T [q; zeta] (the map is a scaled permutation: angles, rates, wheel momenta)."""
+    assert not rmap.free
+    nq = len(rmap.coordinate_names)
+    T = np.zeros((rmap.nx, rmap.nx))
+    for i, (k, s) in enumerate(zip(rmap.q_idx, rmap.q_scale)):
+        T[k, i] = 1.0 / s
+    for j, (k, s) in enumerate(zip(rmap.v_idx, rmap.v_scale)):
+        T[k, nq + j] = 1.0 / s
+    return T
+
+
 def _check_stability(rmap, traj, horizon_expected):
     stab = rc.path_stability(rmap, traj, 4.0, n_times=41)
-    # the bond graph's linearisation has the reference's eigenvalues (sorted real parts)
+    # the bond graph's linearisation is the reference's (in the model's state coordinates), and so
+    # is its largest real eigenvalue (a simple one; the pose gives defective zero eigenvalues, whose
+    # computed values are too sensitive to compare)
+    T = _state_transform(rmap)
     for t in (0.0, 1.3):
         x = rmap.state(traj.q(t), traj.zeta(t))
-        ours = np.sort(np.linalg.eigvals(rc._linearisation(rmap, x, rmap.inputs(traj.torque(t)))).real)
-        theirs = np.sort(np.linalg.eigvals(_reference_jacobian(rmap.ref, traj, t)).real)
-        assert np.max(np.abs(ours - theirs)) < 1e-6 * np.max(np.abs(theirs)), (t, ours, theirs)
+        ours = rc._linearisation(rmap, x, rmap.inputs(traj.torque(t)))
+        theirs = T @ _reference_jacobian(rmap.ref, traj, t) @ np.linalg.inv(T)
+        assert np.max(np.abs(ours - theirs)) < 1e-6 * np.max(np.abs(theirs)), t
+        lam, lam_ref = np.max(np.linalg.eigvals(ours).real), np.max(np.linalg.eigvals(theirs).real)
+        assert lam == pytest.approx(lam_ref, rel=1e-6)
+        if t == 0.0:
+            assert lam == pytest.approx(stab["eigenvalue"][0], rel=1e-9)
     assert stab["eigenvalue"][0] > 5.0  # unstable from the start (the upright waist)
     horizon = rc.open_loop_horizon(stab)
     assert horizon == pytest.approx(horizon_expected, abs=0.15)
@@ -187,3 +206,42 @@ def test_mobile_manipulator_hands_closed_loop(request):
     assert traj.q(2.0)[names.index("q_rh_i3")] == pytest.approx(0.15 * 4.0)
     cl = rc.closed_loop(rmap, traj, 2.0)
     assert cl["error"] <= 1e-8, cl["error"]
+
+
+# ---------------------------------------------------------------- the CLI
+def _cli(*args, timeout=900):
+    import os
+    import subprocess
+    import sys
+
+    env = dict(os.environ, PYTHONPATH=str(ROBOTS.parent) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+    return subprocess.run([sys.executable, "-m", "bondgraph", "crosscheck", *map(str, args)],
+                          capture_output=True, text=True, timeout=timeout, env=env)
+
+
+def test_cli_robot_names_are_the_registry():
+    from bondgraph.cli import CROSSCHECK_ROBOTS
+
+    assert CROSSCHECK_ROBOTS == ("finger", *rc.ROBOTS)
+
+
+def test_cli_robot_usage_errors():
+    p = _cli("--robot", "upper_body", "--flow", timeout=120)
+    assert p.returncode == 2, p.stderr
+    assert "--flow applies to the finger only" in p.stderr and "Traceback" not in p.stderr
+    p = _cli("--robot", "no_such_robot", timeout=120)
+    assert p.returncode == 2 and "invalid choice" in p.stderr
+
+
+@pytest.mark.slow  # about 40 s of CPU: the whole experiment on the 16-DOF upper body, closed loop 10 s
+def test_cli_robot_upper_body(tmp_path):
+    png = tmp_path / "xcheck.png"
+    p = _cli("--robot", "upper_body", "--points", 20, "--plot", png)
+    assert p.returncode == 0, p.stderr
+    figures = dict(line.strip().rsplit(": ", 1) for line in p.stdout.splitlines()[1:])
+    assert float(figures["pointwise zeta_dot_rel"]) < 1e-9
+    assert float(figures["pointwise mass_matrix_rel"]) < 1e-9
+    assert float(figures["open-loop horizon [s]"]) == pytest.approx(2.0, abs=0.15)
+    assert float(figures["open-loop max |q - q_d|"]) <= 1e-6
+    assert float(figures["closed-loop max |q - q_d|"]) <= 1e-8
+    assert png.stat().st_size > 10_000
