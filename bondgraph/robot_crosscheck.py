@@ -339,9 +339,11 @@ class RobotMap:
     """Where the reference's (q, zeta) live in a compiled robot's state vector.
 
     Each coordinate and each reduced velocity is found through its output
-    (:func:`output_name`, :func:`velocity_output_name`): the state whose unit
-    perturbation moves that output by exactly 1.  States not found that way
-    (e.g. momenta) are solved for by Newton's method on the outputs.
+    (:func:`output_name`, the reference's ``velocity_names``): the one state
+    whose perturbation moves that output linearly, ``y = s x_k`` (s = 1 for
+    angles and rates, 1/I_w for a wheel momentum).  States not found that way
+    are solved for by Newton's method on the outputs.  The map is checked at a
+    random state: the outputs of ``state(q, zeta)`` read back (q, zeta).
     """
 
     def __init__(self, system: EquationSystem, ref, backend: str = "auto"):
@@ -385,6 +387,12 @@ class RobotMap:
         self.direct_velocities = all(i is not None for i in self.v_idx)
         #: the velocity states are the reduced velocities themselves (scale 1)
         self.velocity_states = self.direct_velocities and bool(np.all(self.v_scale == 1.0))
+        rng = np.random.default_rng(12345)
+        q, zeta = rng.uniform(-1, 1, len(self.q_out)), rng.uniform(-1, 1, len(self.v_out))
+        back = np.concatenate(self.read(self._y(self.state(q, zeta))))
+        if np.max(np.abs(back - np.concatenate((q, zeta)))) > 1e-10:
+            raise SimulationError("cannot map the reference state onto the model: its outputs do not "
+                                  "read back the coordinates and velocities that were set")
 
     def _output(self, name: str) -> int:
         if name not in self.system.output_names:
