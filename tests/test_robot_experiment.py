@@ -91,6 +91,20 @@ def test_torque_path_is_the_inverse_dynamics(ref_platform):
         assert np.max(np.abs(path(t) - direct)) <= 1e-11 * np.max(np.abs(direct))
 
 
+def test_fig341_torques_agree_between_the_two_fixed_base_references():
+    """The upper body's path torques from MobileManipulator(platform=False) and from the tree
+    LagrangeModel of bondgraph.reference.lagrange (FixedBaseReference), 1e-10 relative."""
+    a = mobile.MobileManipulator.from_robot(platform=False)
+    b = rc.FixedBaseReference.upper_body()
+    assert b.coordinate_names == list(a.coordinate_names) and b.input_names == list(a.input_names)
+    assert b.velocity_names == list(a.velocity_names)
+    ta, tb = rc.Fig341Trajectory(a), rc.Fig341Trajectory(b)
+    for t in (0.0, 1.1, 2.0):
+        assert np.array_equal(ta.q(t), tb.q(t))
+        tau_a, tau_b = ta.torque(t), tb.torque(t)
+        assert np.max(np.abs(tau_a - tau_b)) <= 1e-10 * np.max(np.abs(tau_a)), t
+
+
 def _reference_jacobian(ref, traj, t, h=1e-6):
     """d/dx [q' ; zeta'] of the reference at the path point, central differences; x = (q, zeta)."""
     q0, z0, tau = traj.q(t), traj.zeta(t), traj.torque(t)
