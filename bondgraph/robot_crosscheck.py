@@ -81,6 +81,8 @@ FINGER_COEFFS = (0.25, 0.2, 0.15, 0.1)
 #: platform reference velocities v_d = V_RATE t [m/s], omega_d = OMEGA_RATE t [rad/s]
 V_RATE, OMEGA_RATE = 0.1, 0.05
 POSE = ("x_c", "y_c", "phi")
+#: outputs of joints coupled to a reference coordinate: the little finger follows the ring finger
+COUPLED = re.compile(r"q_([rl]h)_l([1-4])")
 
 
 def joint_coefficient(name: str) -> float:
@@ -377,6 +379,18 @@ class RobotMap:
         self.q_idx, self.v_idx = list(self.q_idx), list(self.v_idx)
         self.q_scale, self.v_scale = np.array(self.q_scale), np.array(self.v_scale)
         known = {i for i in self.q_idx + self.v_idx if i is not None}
+        # coupled joints: a state that is an output named like q_rh_l3 (little finger) copies the
+        # reference coordinate q_rh_r3 (ring finger), as in the reference (thesis 2.2.2.1)
+        self.coupled = []
+        for k_out, name in enumerate(outs):
+            src = COUPLED.fullmatch(name)
+            if src is None:
+                continue
+            master = f"q_{src.group(1)}_r{src.group(2)}"
+            i, sc = self._state_of(k_out, y0, y1, y2)
+            if i is not None and i not in known and master in self.coordinate_names:
+                self.coupled.append((i, sc, self.coordinate_names.index(master)))
+                known.add(i)
         self.free = [i for i in range(self.nx) if i not in known]
         self.unmatched = [k for k, i in zip(self.q_out + self.v_out, self.q_idx + self.v_idx) if i is None]
         if len(self.free) != len(self.unmatched):
@@ -422,6 +436,8 @@ class RobotMap:
         for i, s, v in zip(self.v_idx, self.v_scale, zeta):
             if i is not None:
                 x[i] = v / s
+        for i, s, j in self.coupled:
+            x[i] = q[j] / s
         if self.free:
             target = np.concatenate((np.asarray(q, float), np.asarray(zeta, float)))
             want = np.array([target[j] for j, i in enumerate(self.q_idx + self.v_idx) if i is None])
