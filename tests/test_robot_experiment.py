@@ -212,9 +212,10 @@ def test_mobile_manipulator_closed_loop_10s(mm):
     assert q_end[names.index("x_c")] == pytest.approx(2 * np.sin(2.5), abs=1e-8)
 
 
-@pytest.mark.slow
-def test_mobile_manipulator_hands_closed_loop(request):
-    """50 DOF: the fingers follow [0.25, 0.2, 0.15, 0.1] t^2 (3.1.5.2(b)) while platform and arms move."""
+@pytest.mark.slow  # minutes: the 50-DOF C model's cold build, and the loop (the 10 s run: 451 s CPU)
+def test_mobile_manipulator_hands_closed_loop():
+    """50 DOF: the fingers follow [0.25, 0.2, 0.15, 0.1] t^2 (3.1.5.2(b)) while platform and arms move;
+    0-2 s here (the 0-10 s run gave max |q - q_d| = 8.2e-10, docs/benchmarks.md)."""
     rmap, traj = _robot("mobile_manipulator_hands")
     names = rmap.coordinate_names
     assert traj.q(2.0)[names.index("q_rh_i3")] == pytest.approx(0.15 * 4.0)
