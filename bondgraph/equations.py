@@ -140,6 +140,8 @@ class Block:
     linear: bool
     origins: list = field(default_factory=list)
     _symbolic: tuple | None = None
+    #: owner -> Equation of every block variable (for the local re-tearing of bondgraph.codegen.blocksolve)
+    members: dict | None = None
 
     @property
     def size(self) -> int:
@@ -1098,7 +1100,7 @@ def make_block(sub: nx.DiGraph, eqs: list[Equation], owners: dict) -> Block:
             err.origin, err.variable = eq.origin, tv
             raise err
     return Block(tears, inner, residuals, partials, res_partials, masks, res_masks, linear,
-                 sorted({eq.origin for eq in eqs}))
+                 sorted({eq.origin for eq in eqs}), members=mem)
 
 
 def check_structure(sysm: EquationSystem) -> None:

@@ -53,6 +53,7 @@ from sympy.printing.precedence import PRECEDENCE
 from ..equations import Assign, Block, EquationSystem
 from ..errors import SimulationError
 from ..model import t as TIME
+from . import blocksolve
 from .python import emit_tangents
 from .jacobian import BlockSensitivity, jacobian_program, ordered_jacobian
 from .layout import Layout
@@ -303,6 +304,10 @@ class _Emitter:
             raise SimulationError(f"internal error: unknown program step {st!r}")
 
     def block(self, b: Block, ind: str) -> None:
+        plan = blocksolve.plan_for(b) if b.linear else None
+        if plan is not None:  # a large affine block: local tears, static sparse LU (issue 9)
+            blocksolve.emit_c(self, plan, b, ind, _SINGULAR, _NAN_MATRIX)
+            return
         nm, L = self.nm, self.lines
         n = b.size
         bid = self.block_id[id(b)]

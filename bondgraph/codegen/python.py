@@ -20,6 +20,7 @@ from sympy.printing.pycode import PythonCodePrinter
 
 from ..equations import Assign, Block, EquationSystem
 from ..errors import SimulationError
+from . import blocksolve
 from .layout import Layout
 
 __all__ = ["PythonModel", "generate_python"]
@@ -178,6 +179,10 @@ def emit_tangents(b: Block, expr, emit) -> list[list[tuple[int, str]]]:
 
 
 def _emit_block(b: Block, nm: _Namer, lines: list[str], indent: str) -> None:
+    plan = blocksolve.plan_for(b) if b.linear else None
+    if plan is not None:  # a large affine block: local tears, static sparse LU (issue 9)
+        blocksolve.emit_python(plan, b, nm, lines, indent)
+        return
     n = b.size
     tnames = [nm.new(tv) for tv in b.tears]
     for a in b.inner:
