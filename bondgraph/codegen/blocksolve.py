@@ -52,6 +52,8 @@ __all__ = ["Plan", "plan_for", "local_block", "MODE"]
 MODE = os.environ.get("BONDGRAPH_BLOCK_SOLVE", "auto")
 #: linear blocks with fewer default tears keep the dense solve
 MIN_TEARS = 3
+#: group sizes tried (neighbouring instance groups merged, see _cluster); the cheapest is kept
+CLUSTER_SIZES = (1, 2, 3, 4, 6)
 #: the structured form is used when its estimated cost is below GAIN x the dense one
 GAIN = 0.8
 #: a multiplier above this (or not finite) sends the block to the dense fallback
@@ -128,17 +130,66 @@ def _merge_groups(key: dict, deps: dict, seeds: set) -> dict:
     return {v: find(g) for v, g in key.items()}
 
 
-def local_block(b):
-    """The block ``b`` torn locally (see the module docstring), or None if it cannot be."""
+def _cluster(key: dict, deps: dict, size: int) -> dict:
+    """Coarser groups: up to ``size`` neighbouring groups of a forest of groups become one
+    (each tree from its centre, breadth first); ``key`` unchanged for size 1 or no forest."""
+    if size <= 1:
+        return key
+    g = nx.Graph()
+    g.add_nodes_from(sorted(set(key.values()), key=str))
+    for v, used in deps.items():
+        for a in used:
+            if key[a] != key[v]:
+                g.add_edge(key[a], key[v])
+    if not nx.is_forest(g):
+        return key
+    cluster: dict = {}
+    count: dict = {}
+    for comp in sorted(nx.connected_components(g), key=lambda c: min(map(str, c))):
+        tree = g.subgraph(comp)
+        root = min(nx.center(tree), key=str)
+        cluster[root] = root
+        count[root] = 1
+        for parent, child in nx.bfs_edges(tree, root, sort_neighbors=lambda ns: sorted(ns, key=str)):
+            c = cluster[parent]
+            if count[c] < size:
+                cluster[child] = c
+                count[c] += 1
+            else:
+                cluster[child] = child
+                count[child] = 1
+    return {v: cluster[gk] for v, gk in key.items()}
+
+
+def _prepare(b):
+    """(members, variable order, dependencies, instance groups) of block ``b`` (cached), or None."""
+    if getattr(b, "_prepared", None) is None:
+        mem = getattr(b, "members", None)
+        if not mem:
+            return None
+        in_block = set(mem)
+        order = list(b.tears) + [a.symbol for a in b.inner]
+        deps = {v: sorted(mem[v].expr.free_symbols & in_block, key=lambda s: s.name) for v in order}
+        b._prepared = (mem, order, deps, _merge_groups(_instance_groups(mem), deps, set(b.tears)))
+    return b._prepared
+
+
+def local_block(b, size: int = 1, structure_only: bool = False):
+    """The block ``b`` torn locally (see the module docstring), or (None, groups) if it cannot be.
+
+    ``size`` > 1 merges up to that many neighbouring groups into one
+    (:func:`_cluster`): fewer interface tears, denser groups.  With
+    ``structure_only`` the result has only the tears, masks and groups
+    (structural masks, no derivatives): enough to estimate the cost.
+    """
     from ..equations import Assign, Block, _partial, _tear_priority
 
-    mem = getattr(b, "members", None)
-    if not mem:
+    prep = _prepare(b)
+    if prep is None:
         return None, 0
+    mem, order, deps, base = prep
     in_block = set(mem)
-    order = list(b.tears) + [a.symbol for a in b.inner]
-    deps = {v: [a for a in sorted(mem[v].expr.free_symbols & in_block, key=lambda s: s.name)] for v in order}
-    key = _merge_groups(_instance_groups(mem), deps, set(b.tears))
+    key = _cluster(base, deps, size)
     ngroups = len(set(key.values()))
     if ngroups < 2:
         return None, ngroups
@@ -174,6 +225,11 @@ def local_block(b):
     masks: dict = {tv: 1 << k for k, tv in enumerate(tears)}
 
     def parts_of(expr, cached=None):
+        if structure_only:
+            mask = 0
+            for a in expr.free_symbols & in_block:
+                mask |= masks.get(a, 0)
+            return None, mask
         if cached is not None:
             parts = cached
         else:
@@ -197,8 +253,10 @@ def local_block(b):
     residuals, res_partials, res_masks = [], [], []
     for tv in tears:
         eq = mem[tv]
-        r = tv - eq.expr if eq.kind == "assign" else eq.expr
+        r = tv - eq.expr if eq.kind == "assign" and not structure_only else eq.expr
         parts, mask = parts_of(r)
+        if structure_only and eq.kind == "assign":
+            mask |= masks[tv]
         if mask == 0:
             return None, ngroups
         residuals.append(r)
@@ -311,7 +369,20 @@ def plan_for(b) -> Plan | None:
     b._plan = None
     if MODE == "dense" or not b.linear or b.size < MIN_TEARS:
         return None
-    blk, ngroups = local_block(b)
+    best = None
+    for size in CLUSTER_SIZES:  # the cheapest granularity, by the structure alone
+        blk, ngroups = local_block(b, size, structure_only=True)
+        if blk is None:
+            continue
+        el = elimination(blk.res_masks, blk.groups)
+        if el is None:
+            continue
+        cost = _tangent_cost(blk) + el[1]
+        if best is None or cost < best[0]:
+            best = (cost, size)
+    if best is None:
+        return None
+    blk, ngroups = local_block(b, best[1])
     if blk is None:
         return None
     el = elimination(blk.res_masks, blk.groups)
@@ -324,6 +395,7 @@ def plan_for(b) -> Plan | None:
     if MODE != "structured" and not cost < GAIN * dense:
         return None
     b._plan = Plan(blk, steps, ngroups, cost, dense)
+    b._plan.cluster = best[1]
     return b._plan
 
 
