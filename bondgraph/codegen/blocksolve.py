@@ -130,14 +130,14 @@ def _merge_groups(key: dict, deps: dict, seeds: set) -> dict:
     return {v: find(g) for v, g in key.items()}
 
 
-def _cluster(key: dict, deps: dict, size: int) -> dict:
+def _cluster(key: list, deps: list, size: int) -> list:
     """Coarser groups: up to ``size`` neighbouring groups of a forest of groups become one
     (each tree from its centre, breadth first); ``key`` unchanged for size 1 or no forest."""
     if size <= 1:
         return key
     g = nx.Graph()
-    g.add_nodes_from(sorted(set(key.values()), key=str))
-    for v, used in deps.items():
+    g.add_nodes_from(sorted(set(key), key=str))
+    for v, used in enumerate(deps):
         for a in used:
             if key[a] != key[v]:
                 g.add_edge(key[a], key[v])
@@ -158,20 +158,85 @@ def _cluster(key: dict, deps: dict, size: int) -> dict:
             else:
                 cluster[child] = child
                 count[child] = 1
-    return {v: cluster[gk] for v, gk in key.items()}
+    return [cluster[gk] for gk in key]
 
 
 def _prepare(b):
-    """(members, variable order, dependencies, instance groups) of block ``b`` (cached), or None."""
+    """Block ``b`` as integers (cached), or None: (members, variables, dependencies by index,
+    residual flags, instance group by index)."""
     if getattr(b, "_prepared", None) is None:
         mem = getattr(b, "members", None)
         if not mem:
             return None
-        in_block = set(mem)
         order = list(b.tears) + [a.symbol for a in b.inner]
-        deps = {v: sorted(mem[v].expr.free_symbols & in_block, key=lambda s: s.name) for v in order}
-        b._prepared = (mem, order, deps, _merge_groups(_instance_groups(mem), deps, set(b.tears)))
+        idx = {v: i for i, v in enumerate(order)}
+        deps = [sorted(idx[a] for a in mem[v].expr.free_symbols if a in idx) for v in order]
+        key = _merge_groups(_instance_groups(mem), {v: [order[a] for a in deps[i]] for i, v in enumerate(order)},
+                            set(b.tears))
+        b._prepared = (mem, order, deps, [mem[v].kind == "residual" for v in order], [key[v] for v in order])
     return b._prepared
+
+
+def _priority(name: str, indeg: int, outdeg: int) -> tuple:
+    return (name.startswith("der("), name.startswith("dot("), indeg * outdeg)
+
+
+def _local_tears(order: list, deps: list, residual: list, key: list) -> tuple[list[int], list[int]]:
+    """(tears, inner order) by index: residuals, every variable read across groups, then the
+    greedy tears of the cycles left inside each group (as ``make_block`` tears a block)."""
+    n = len(order)
+    tears = [i for i in range(n) if residual[i]]
+    is_tear = [False] * n
+    for i in tears:
+        is_tear[i] = True
+    for v in range(n):
+        for a in deps[v]:
+            if key[a] != key[v] and not is_tear[a]:
+                is_tear[a] = True
+    tears += [i for i in range(n) if is_tear[i] and not residual[i]]
+    while True:
+        g = nx.DiGraph()
+        g.add_nodes_from(i for i in range(n) if not is_tear[i])
+        g.add_edges_from((a, v) for v in range(n) if not is_tear[v] for a in deps[v] if not is_tear[a])
+        cyc = [c for c in nx.strongly_connected_components(g) if len(c) > 1 or any(g.has_edge(v, v) for v in c)]
+        if not cyc:
+            break
+        for c in cyc:
+            sub = g.subgraph(c)
+            while True:  # tear inside this component until it is acyclic
+                best = max(sorted(sub.nodes, key=lambda i: order[i].name),
+                           key=lambda i: _priority(order[i].name, sub.in_degree(i), sub.out_degree(i)))
+                tears.append(best)
+                is_tear[best] = True
+                sub = sub.subgraph([i for i in sub.nodes if i != best])
+                left = [x for x in nx.strongly_connected_components(sub)
+                        if len(x) > 1 or any(sub.has_edge(v, v) for v in x)]
+                if not left:
+                    break
+                sub = sub.subgraph(set().union(*left))
+    # inner order: Kahn's algorithm, ties in variable order (deterministic)
+    import heapq
+
+    users: list = [[] for _ in range(n)]
+    need = [0] * n
+    for v in range(n):
+        if is_tear[v]:
+            continue
+        for a in deps[v]:
+            if not is_tear[a]:
+                users[a].append(v)
+                need[v] += 1
+    ready = [v for v in range(n) if not is_tear[v] and need[v] == 0]
+    heapq.heapify(ready)
+    inner = []
+    while ready:
+        v = heapq.heappop(ready)
+        inner.append(v)
+        for w in users[v]:
+            need[w] -= 1
+            if need[w] == 0:
+                heapq.heappush(ready, w)
+    return tears, inner
 
 
 def local_block(b, size: int = 1, structure_only: bool = False):
@@ -182,54 +247,42 @@ def local_block(b, size: int = 1, structure_only: bool = False):
     ``structure_only`` the result has only the tears, masks and groups
     (structural masks, no derivatives): enough to estimate the cost.
     """
-    from ..equations import Assign, Block, _partial, _tear_priority
+    from ..equations import Assign, Block, _partial
 
     prep = _prepare(b)
     if prep is None:
         return None, 0
-    mem, order, deps, base = prep
-    in_block = set(mem)
+    mem, order, deps, residual, base = prep
     key = _cluster(base, deps, size)
-    ngroups = len(set(key.values()))
+    ngroups = len(set(key))
     if ngroups < 2:
         return None, ngroups
-    tears = [v for v in order if mem[v].kind == "residual"]
-    is_tear = set(tears)
-    readers_outside = set()  # every variable read by an equation of another group
-    for v in order:
-        for a in deps[v]:
-            if key[a] != key[v]:
-                readers_outside.add(a)
-    for v in order:
-        if v in readers_outside and v not in is_tear:
-            tears.append(v)
-            is_tear.add(v)
-    g = nx.DiGraph()
-    g.add_nodes_from(order)
-    for v in order:
-        for a in deps[v]:
-            g.add_edge(a, v)
-    rest = g.copy()
-    rest.remove_nodes_from(tears)
-    while True:
-        cyc = [c for c in nx.strongly_connected_components(rest)
-               if len(c) > 1 or any(rest.has_edge(v, v) for v in c)]
-        if not cyc:
-            break
-        for c in cyc:
-            best = max(sorted(c, key=lambda s: s.name), key=lambda s: _tear_priority(s, mem[s], rest))
-            tears.append(best)
-            rest.remove_node(best)
-    inner_order = list(nx.topological_sort(rest))
+    tears, inner_order = _local_tears(order, deps, residual, key)
+    if structure_only:
+        masks = [0] * len(order)
+        for k, i in enumerate(tears):
+            masks[i] = 1 << k
+        for v in inner_order:
+            m = 0
+            for a in deps[v]:
+                m |= masks[a]
+            masks[v] = m
+        res_masks = []
+        for k, i in enumerate(tears):
+            m = masks[i] if not residual[i] else 0
+            for a in deps[i]:
+                m |= masks[a]
+            res_masks.append(m)
+        blk = Block([order[i] for i in tears], [], [], [], [], {order[v]: masks[v] for v in inner_order},
+                    res_masks, True)
+        blk.groups = [key[i] for i in tears]
+        return blk, ngroups
+    in_block = set(order)
     known = {a.symbol: p for a, p in zip(b.inner, b.partials)}
-    masks: dict = {tv: 1 << k for k, tv in enumerate(tears)}
+    tsyms = [order[i] for i in tears]
+    masks: dict = {tv: 1 << k for k, tv in enumerate(tsyms)}
 
     def parts_of(expr, cached=None):
-        if structure_only:
-            mask = 0
-            for a in expr.free_symbols & in_block:
-                mask |= masks.get(a, 0)
-            return None, mask
         if cached is not None:
             parts = cached
         else:
@@ -244,26 +297,25 @@ def local_block(b, size: int = 1, structure_only: bool = False):
         return parts, mask
 
     inner, partials = [], []
-    for v in inner_order:
+    for i in inner_order:
+        v = order[i]
         eq = mem[v]
         parts, mask = parts_of(eq.expr, known.get(v))
         inner.append(Assign(v, eq.expr, eq.origin))
         partials.append(parts)
         masks[v] = mask
     residuals, res_partials, res_masks = [], [], []
-    for tv in tears:
+    for tv in tsyms:
         eq = mem[tv]
-        r = tv - eq.expr if eq.kind == "assign" and not structure_only else eq.expr
+        r = tv - eq.expr if eq.kind == "assign" else eq.expr
         parts, mask = parts_of(r)
-        if structure_only and eq.kind == "assign":
-            mask |= masks[tv]
         if mask == 0:
             return None, ngroups
         residuals.append(r)
         res_partials.append(parts)
         res_masks.append(mask)
-    blk = Block(tears, inner, residuals, partials, res_partials, masks, res_masks, True, list(b.origins))
-    blk.groups = [key[tv] for tv in tears]
+    blk = Block(tsyms, inner, residuals, partials, res_partials, masks, res_masks, True, list(b.origins))
+    blk.groups = [key[i] for i in tears]
     return blk, ngroups
 
 
