@@ -40,6 +40,8 @@ Jacobian keep the default tears.
 """
 from __future__ import annotations
 
+import gc
+import heapq
 import os
 from dataclasses import dataclass
 
@@ -50,10 +52,12 @@ __all__ = ["Plan", "plan_for", "local_block", "MODE"]
 
 #: "auto" (by estimated cost), "dense" (never) or "structured" (whenever the block allows it)
 MODE = os.environ.get("BONDGRAPH_BLOCK_SOLVE", "auto")
+#: elimination stages up to this many columns choose pivots by least fill (else Markowitz's count)
+MIN_FILL_STAGE = 200
 #: linear blocks with fewer default tears keep the dense solve
 MIN_TEARS = 3
 #: group sizes tried (neighbouring instance groups merged, see _cluster); the cheapest is kept
-CLUSTER_SIZES = (1, 2, 3, 4, 6)
+CLUSTER_SIZES = (1, 2, 4, 6)
 #: the structured form is used when its estimated cost is below GAIN x the dense one
 GAIN = 0.8
 #: a multiplier above this (or not finite) sends the block to the dense fallback
@@ -181,6 +185,58 @@ def _priority(name: str, indeg: int, outdeg: int) -> tuple:
     return (name.startswith("der("), name.startswith("dot("), indeg * outdeg)
 
 
+def _cycles(nodes: list, succ: list, is_tear: list) -> list[list[int]]:
+    """The cyclic strongly connected components among ``nodes`` (Tarjan, iterative; torn nodes skipped)."""
+    inside = set(nodes)
+    index: dict = {}
+    low: dict = {}
+    on: set = set()
+    stack: list = []
+    out = []
+    counter = 0
+    for root in nodes:
+        if root in index:
+            continue
+        index[root] = low[root] = counter
+        counter += 1
+        stack.append(root)
+        on.add(root)
+        it = [(root, iter(succ[root]))]
+        while it:
+            v, children = it[-1]
+            advanced = False
+            for w in children:
+                if is_tear[w] or w not in inside:
+                    continue
+                if w not in index:
+                    index[w] = low[w] = counter
+                    counter += 1
+                    stack.append(w)
+                    on.add(w)
+                    it.append((w, iter(succ[w])))
+                    advanced = True
+                    break
+                if w in on:
+                    low[v] = min(low[v], index[w])
+            if advanced:
+                continue
+            it.pop()
+            if it:
+                u = it[-1][0]
+                low[u] = min(low[u], low[v])
+            if low[v] == index[v]:
+                comp = []
+                while True:
+                    w = stack.pop()
+                    on.discard(w)
+                    comp.append(w)
+                    if w == v:
+                        break
+                if len(comp) > 1 or any(x == v for x in succ[v] if not is_tear[x]):
+                    out.append(sorted(comp))
+    return out
+
+
 def _local_tears(order: list, deps: list, residual: list, key: list) -> tuple[list[int], list[int]]:
     """(tears, inner order) by index: residuals, every variable read across groups, then the
     greedy tears of the cycles left inside each group (as ``make_block`` tears a block)."""
@@ -194,28 +250,30 @@ def _local_tears(order: list, deps: list, residual: list, key: list) -> tuple[li
             if key[a] != key[v] and not is_tear[a]:
                 is_tear[a] = True
     tears += [i for i in range(n) if is_tear[i] and not residual[i]]
-    while True:
-        g = nx.DiGraph()
-        g.add_nodes_from(i for i in range(n) if not is_tear[i])
-        g.add_edges_from((a, v) for v in range(n) if not is_tear[v] for a in deps[v] if not is_tear[a])
-        cyc = [c for c in nx.strongly_connected_components(g) if len(c) > 1 or any(g.has_edge(v, v) for v in c)]
-        if not cyc:
-            break
-        for c in cyc:
-            sub = g.subgraph(c)
-            while True:  # tear inside this component until it is acyclic
-                best = max(sorted(sub.nodes, key=lambda i: order[i].name),
-                           key=lambda i: _priority(order[i].name, sub.in_degree(i), sub.out_degree(i)))
-                tears.append(best)
-                is_tear[best] = True
-                sub = sub.subgraph([i for i in sub.nodes if i != best])
-                left = [x for x in nx.strongly_connected_components(sub)
-                        if len(x) > 1 or any(sub.has_edge(v, v) for v in x)]
-                if not left:
-                    break
-                sub = sub.subgraph(set().union(*left))
+    succ: list = [[] for _ in range(n)]
+    for v in range(n):
+        if not is_tear[v]:
+            for a in deps[v]:
+                if not is_tear[a]:
+                    succ[a].append(v)
+    work = [[i for i in range(n) if not is_tear[i]]]
+    while work:
+        nodes = work.pop()
+        for comp in _cycles(nodes, succ, is_tear):
+            live = set(comp)
+            indeg = {i: 0 for i in comp}
+            outdeg = {i: 0 for i in comp}
+            for a in comp:
+                for v in succ[a]:
+                    if v in live:
+                        outdeg[a] += 1
+                        indeg[v] += 1
+            best = max(sorted(comp, key=lambda i: order[i].name),
+                       key=lambda i: _priority(order[i].name, indeg[i], outdeg[i]))
+            tears.append(best)
+            is_tear[best] = True
+            work.append([i for i in comp if i != best])
     # inner order: Kahn's algorithm, ties in variable order (deterministic)
-    import heapq
 
     users: list = [[] for _ in range(n)]
     need = [0] * n
@@ -236,6 +294,8 @@ def _local_tears(order: list, deps: list, residual: list, key: list) -> tuple[li
             need[w] -= 1
             if need[w] == 0:
                 heapq.heappush(ready, w)
+    if len(inner) + len(tears) != n:
+        raise AssertionError("internal error: local tearing left a cycle")
     return tears, inner
 
 
@@ -348,12 +408,24 @@ def group_order(res_masks: list[int], group: list) -> list | None:
     return order
 
 
-def elimination(res_masks: list[int], group: list | None = None) -> tuple[list, int] | None:
+def _fill(k: int, p: int, rows: dict, cols: dict) -> int:
+    """New nonzeros that pivoting on (p, k) would create."""
+    right = rows[p]
+    n = 0
+    for i in cols[k]:
+        if i != p:
+            ri = rows[i]
+            n += sum(1 for j in right if j != k and j not in ri)
+    return n
+
+
+def elimination(res_masks: list[int], group: list | None = None, least_fill: bool = True) -> tuple[list, int] | None:
     """Static sparse LU of a matrix with row patterns ``res_masks``: (steps, flops), or None.
 
     Pivots are the entries of a perfect matching of rows to columns (the
     diagonal when every row holds its own column); the order is Markowitz's
-    (least (|column| - 1)(|row| - 1) first, ties by index), group by group
+    (least fill first, then least (|column| - 1)(|row| - 1), then by index;
+    Markowitz alone in stages above :data:`MIN_FILL_STAGE` columns), group by group
     when ``group`` (the group of each column) is given and the groups form a
     forest: leaves to root, so that the fill stays inside each parent.
     """
@@ -388,7 +460,11 @@ def elimination(res_masks: list[int], group: list | None = None) -> tuple[list, 
     steps, flops = [], 0
     for stage in stages:
         while stage:
-            k = min(stage, key=lambda c: ((len(cols[c]) - 1) * (len(rows[row_of[c]]) - 1), c))
+            if least_fill and len(stage) <= MIN_FILL_STAGE:
+                k = min(stage, key=lambda c: (_fill(c, row_of[c], rows, cols),
+                                              (len(cols[c]) - 1) * (len(rows[row_of[c]]) - 1), c))
+            else:
+                k = min(stage, key=lambda c: ((len(cols[c]) - 1) * (len(rows[row_of[c]]) - 1), c))
             stage.discard(k)
             p = row_of[k]
             below = sorted(cols[k] - {p})
@@ -421,12 +497,26 @@ def plan_for(b) -> Plan | None:
     b._plan = None
     if MODE == "dense" or not b.linear or b.size < MIN_TEARS:
         return None
+    # many small acyclic objects, freed by reference counting: the cyclic collector's
+    # traversals of the model's sympy objects would only cost time (as in derive_equations)
+    paused = gc.isenabled()
+    if paused:
+        gc.disable()
+    try:
+        b._plan = _plan(b)
+    finally:
+        if paused:
+            gc.enable()
+    return b._plan
+
+
+def _plan(b) -> Plan | None:
     best = None
     for size in CLUSTER_SIZES:  # the cheapest granularity, by the structure alone
         blk, ngroups = local_block(b, size, structure_only=True)
         if blk is None:
             continue
-        el = elimination(blk.res_masks, blk.groups)
+        el = elimination(blk.res_masks, blk.groups, least_fill=False)
         if el is None:
             continue
         cost = _tangent_cost(blk) + el[1]
@@ -446,9 +536,9 @@ def plan_for(b) -> Plan | None:
     cost = _tangent_cost(blk) + flops
     if MODE != "structured" and not cost < GAIN * dense:
         return None
-    b._plan = Plan(blk, steps, ngroups, cost, dense)
-    b._plan.cluster = best[1]
-    return b._plan
+    plan = Plan(blk, steps, ngroups, cost, dense)
+    plan.cluster = best[1]
+    return plan
 
 
 # ------------------------------------------------------------------ emission
