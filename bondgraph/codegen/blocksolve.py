@@ -59,7 +59,7 @@ MIN_TEARS = 3
 #: group sizes tried (neighbouring instance groups merged, see _cluster); the cheapest is kept
 CLUSTER_SIZES = (1, 2, 4, 6)
 #: the structured form is used when its estimated cost is below GAIN x the dense one
-GAIN = 0.8
+GAIN = 0.95
 #: a multiplier above this (or not finite) sends the block to the dense fallback
 MAX_MULTIPLIER = 1e12
 #: local tear counts above this get no dense fallback (its matrix would not fit): a failed pivot is an error
@@ -322,20 +322,24 @@ def local_block(b, size: int = 1, structure_only: bool = False):
         masks = [0] * len(order)
         for k, i in enumerate(tears):
             masks[i] = 1 << k
+        terms = 0  # multiply-adds of the tangent code: one per (partial, bit of its variable's mask)
         for v in inner_order:
             m = 0
             for a in deps[v]:
                 m |= masks[a]
+                terms += bin(masks[a]).count("1")
             masks[v] = m
         res_masks = []
         for k, i in enumerate(tears):
             m = masks[i] if not residual[i] else 0
             for a in deps[i]:
                 m |= masks[a]
+                terms += bin(masks[a]).count("1")
             res_masks.append(m)
         blk = Block([order[i] for i in tears], [], [], [], [], {order[v]: masks[v] for v in inner_order},
                     res_masks, True)
         blk.groups = [key[i] for i in tears]
+        blk.tangent_terms = terms
         return blk, ngroups
     in_block = set(order)
     known = {a.symbol: p for a, p in zip(b.inner, b.partials)}
@@ -487,7 +491,14 @@ def elimination(res_masks: list[int], group: list | None = None, least_fill: boo
 
 
 def _tangent_cost(b) -> int:
-    return sum(bin(m).count("1") for m in b.masks.values()) + sum(bin(m).count("1") for m in b.res_masks)
+    """Multiply-adds of the block's tangent code (one per partial and bit of its variable's mask)."""
+    if getattr(b, "tangent_terms", None) is not None:
+        return b.tangent_terms
+    terms = 0
+    for parts in list(b.partials) + list(b.res_partials):
+        for a, _d in parts:
+            terms += bin(b.masks.get(a, 0)).count("1")
+    return terms
 
 
 def plan_for(b) -> Plan | None:
