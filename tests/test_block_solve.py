@@ -144,8 +144,8 @@ def test_a_coupling_graph_with_a_cycle_is_not_ordered_as_a_tree():
     assert sorted(k for _, k, _, _ in steps) == [0, 1, 2]
 
 
-@pytest.mark.slow
 def test_structured_solve_in_c(monkeypatch, tmp_path):
+    # two small gcc builds (about 5 s of CPU in all)
     from bondgraph.codegen.c import CompilerUnavailable, compile_c_model
 
     monkeypatch.setenv("BONDGRAPH_CACHE_DIR", str(tmp_path))
@@ -165,3 +165,10 @@ def test_structured_solve_in_c(monkeypatch, tmp_path):
         pytest.skip("no C compiler")
     assert _compare(system, structured, dense_py, 5) < TOL
     assert _compare(system, fallback, dense_py, 6) < TOL
+
+
+def test_small_mechanisms_keep_the_dense_solve(monkeypatch):
+    # the estimate chooses the dense solve where it is cheaper: a 4-link chain
+    monkeypatch.setattr(blocksolve, "MODE", "auto")
+    system = compile_model(chain_model(4, 9))
+    assert [blocksolve.plan_for(b) for b in system.blocks if b.linear] == [None]
