@@ -177,7 +177,13 @@ def _prepare(b):
         deps = [sorted(idx[a] for a in mem[v].expr.free_symbols if a in idx) for v in order]
         key = _merge_groups(_instance_groups(mem), {v: [order[a] for a in deps[i]] for i, v in enumerate(order)},
                             set(b.tears))
-        b._prepared = (mem, order, deps, [mem[v].kind == "residual" for v in order], [key[v] for v in order])
+        # partials that are +-1 (copies and sign changes: free in compiled code) do not count as work
+        unit = set()
+        for v, parts in list(zip([a.symbol for a in b.inner], b.partials)) + list(zip(b.tears, b.res_partials)):
+            for a, d in parts:
+                if d.is_Number and abs(d) == 1:
+                    unit.add((idx[v], idx[a]))
+        b._prepared = (mem, order, deps, [mem[v].kind == "residual" for v in order], [key[v] for v in order], unit)
     return b._prepared
 
 
@@ -312,7 +318,7 @@ def local_block(b, size: int = 1, structure_only: bool = False):
     prep = _prepare(b)
     if prep is None:
         return None, 0
-    mem, order, deps, residual, base = prep
+    mem, order, deps, residual, base, unit = prep
     key = _cluster(base, deps, size)
     ngroups = len(set(key))
     if ngroups < 2:
@@ -327,14 +333,16 @@ def local_block(b, size: int = 1, structure_only: bool = False):
             m = 0
             for a in deps[v]:
                 m |= masks[a]
-                terms += bin(masks[a]).count("1")
+                if (v, a) not in unit:
+                    terms += bin(masks[a]).count("1")
             masks[v] = m
         res_masks = []
         for k, i in enumerate(tears):
             m = masks[i] if not residual[i] else 0
             for a in deps[i]:
                 m |= masks[a]
-                terms += bin(masks[a]).count("1")
+                if (i, a) not in unit:
+                    terms += bin(masks[a]).count("1")
             res_masks.append(m)
         blk = Block([order[i] for i in tears], [], [], [], [], {order[v]: masks[v] for v in inner_order},
                     res_masks, True)
@@ -491,13 +499,15 @@ def elimination(res_masks: list[int], group: list | None = None, least_fill: boo
 
 
 def _tangent_cost(b) -> int:
-    """Multiply-adds of the block's tangent code (one per partial and bit of its variable's mask)."""
+    """Multiply-adds of the block's tangent code (one per partial other than +-1 and bit of its
+    variable's mask)."""
     if getattr(b, "tangent_terms", None) is not None:
         return b.tangent_terms
     terms = 0
     for parts in list(b.partials) + list(b.res_partials):
-        for a, _d in parts:
-            terms += bin(b.masks.get(a, 0)).count("1")
+        for a, d in parts:
+            if not (d.is_Number and abs(d) == 1):
+                terms += bin(b.masks.get(a, 0)).count("1")
     return terms
 
 
@@ -543,7 +553,8 @@ def _plan(b) -> Plan | None:
         return None
     steps, flops = el
     n = b.size
-    dense = _tangent_cost(b) + 2 * n ** 3 // 3 + 2 * n * n
+    # the dense LU is a loop with pivot search and row swaps: about twice the cost per flop
+    dense = _tangent_cost(b) + 2 * (2 * n ** 3 // 3 + 2 * n * n)
     cost = _tangent_cost(blk) + flops
     if MODE != "structured" and not cost < GAIN * dense:
         return None
