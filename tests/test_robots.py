@@ -233,6 +233,9 @@ SPECS = {
     "mobile_manipulator_motors": Spec("mobile_manipulator_motors", platform=True, motors=True),
     "mobile_manipulator_hands": Spec("mobile_manipulator_hands", platform=True, hands=True),
     "assistant": Spec("assistant", platform=True, hands=True, head=True),
+    "mobile_manipulator_hands_motors": Spec("mobile_manipulator_hands_motors", platform=True, hands=True,
+                                            motors=True),
+    "assistant_motors": Spec("assistant_motors", platform=True, hands=True, head=True, motors=True),
 }
 
 
@@ -479,9 +482,11 @@ def test_motor_variant_energy_is_conserved_without_inputs_and_dissipation():
 
 
 @pytest.mark.slow     # the C build of 111 and 123 states (minutes of gcc today, issue 9)
-@pytest.mark.parametrize("name", ["mobile_manipulator_hands", "assistant"])
+@pytest.mark.parametrize("name", ["mobile_manipulator_hands", "assistant",
+                                  "mobile_manipulator_hands_motors", "assistant_motors"])
 def test_big_robots_energy_rate_is_the_input_power(name):
-    rel, scale = energy_rate_figure(name, stop=0.1, backend="c")
+    # the motor variants' electrical and shaft modes are stiff: a shorter run, as for 18 DOF
+    rel, scale = energy_rate_figure(name, stop=0.05 if SPECS[name].motors else 0.1, backend="c")
     print(f"{name}: dE/dt vs input power {rel:.2e} (scale {scale:.3g} W)")
     assert rel < RTOL
 
@@ -533,9 +538,12 @@ def test_robot_compiles_and_simulates_one_second(name, dof):
     assert len(system.state_names) == dof + n_angles + n_motor
 
 
-@pytest.mark.slow     # the C build of 111 and 123 states
-@pytest.mark.parametrize("name,dof", [("mobile_manipulator_hands", 50), ("assistant", 56)])
+@pytest.mark.slow     # the C build of 111 to 129 states
+@pytest.mark.parametrize("name,dof", [("mobile_manipulator_hands", 50), ("assistant", 56),
+                                      ("mobile_manipulator_hands_motors", 50), ("assistant_motors", 56)])
 def test_big_robot_compiles_and_simulates_one_second(name, dof):
     system, res = _run_from_rest(name, "c")
     # joint rates and angles, + the little fingers' 2 x 4 angles, wheel angles, pose
-    assert len(system.state_names) == 2 * dof + 8 + 3
+    # (+ each motor's current, rotor momentum and shaft twist)
+    n_motor = 6 if SPECS[name].motors else 0
+    assert len(system.state_names) == 2 * dof + 8 + 3 + n_motor
