@@ -876,7 +876,9 @@ class _Builder:
                 raise EquationError(f"internal error: no equation for '{v}'")
             where = origin_of.get(v, eq.origin)
             expr = eq.expr
-            free = expr.free_symbols  # a full traversal of expr: computed once per equation
+            # a full traversal of expr, computed once per equation; sorted, as a set's order
+            # follows PYTHONHASHSEED and the stack order below fixes the order of the equations
+            free = _by_name(expr.free_symbols)
             twice = [derived[a] for a in free if a in derived]
             if twice:
                 raise EquationError(
@@ -1079,7 +1081,7 @@ def sort_equations(eqs: list[Equation], known: set) -> list:
     g = nx.DiGraph()
     g.add_nodes_from(owners)
     for eq in eqs:
-        for a in eq.expr.free_symbols:
+        for a in _by_name(eq.expr.free_symbols):  # edge order drives the topological order
             if a in owners:
                 g.add_edge(a, eq.owner)
             elif a not in known:
@@ -1088,16 +1090,35 @@ def sort_equations(eqs: list[Equation], known: set) -> list:
     program: list = []
     cond = nx.condensation(g)
     members = nx.get_node_attributes(cond, "members")
+    rank = {eq.owner: k for k, eq in enumerate(eqs)}
     for c in nx.topological_sort(cond):
-        mem = members[c]
+        mem = sorted(members[c], key=rank.__getitem__)  # a set: put it back in equation order
         if len(mem) == 1:
             (v,) = mem
             eq = owners[v]
             if eq.kind == "assign" and not g.has_edge(v, v):
                 program.append(Assign(v, eq.expr, eq.origin))
                 continue
-        program.append(make_block(g.subgraph(mem).copy(), [owners[v] for v in mem], owners))
+        program.append(make_block(_subgraph(g, mem), [owners[v] for v in mem], owners))
     return program
+
+
+def _by_name(syms) -> list:
+    """``syms`` (a set) as a list in a fixed order: a set's order changes with PYTHONHASHSEED."""
+    return sorted(syms, key=str)
+
+
+def _subgraph(g: nx.DiGraph, nodes: list) -> nx.DiGraph:
+    """The subgraph of ``g`` on ``nodes``, its nodes and edges in a fixed order.
+
+    ``g.subgraph`` iterates a set of the nodes, so its order (and the tears and
+    inner order chosen from it) would follow PYTHONHASHSEED.
+    """
+    keep = set(nodes)
+    sub = nx.DiGraph()
+    sub.add_nodes_from(nodes)
+    sub.add_edges_from((u, v) for u in nodes for v in g.successors(u) if v in keep)
+    return sub
 
 
 def _tear_priority(sym: sp.Symbol, eq: Equation, sub: nx.DiGraph) -> tuple:
