@@ -4,11 +4,13 @@ The compiled-model cache is keyed by the C text, so the same model must give
 byte-identical C (and NumPy source) in every Python process.  Sets of sympy
 symbols iterate in an order that follows the string hash seed; this test
 generates the programs of a few small models in subprocesses with different
-seeds and requires identical text.
+seeds and requires identical text.  Before the fix (bondgraph/equations.py:
+time derivatives, equation sorting and block tearing iterated sets) the C and
+NumPy source of pendulum2, bridge and urdf_tree changed with the seed;
+two_inertias did not (kept as a control).
 """
 from __future__ import annotations
 
-import hashlib
 import json
 import os
 import subprocess
@@ -115,8 +117,8 @@ print(json.dumps(out))
 
 def _programs(seed: str) -> dict:
     env = dict(os.environ, PYTHONHASHSEED=seed, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
-    res = subprocess.run([sys.executable, "-c", SCRIPT, str(ROOT)], env=env, cwd=str(ROOT), capture_output=True, text=True,
-                         timeout=300)
+    res = subprocess.run([sys.executable, "-c", SCRIPT, str(ROOT)], env=env, cwd=str(ROOT),
+                         capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-3000:]
     return json.loads(res.stdout.strip().splitlines()[-1])
 
