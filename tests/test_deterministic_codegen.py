@@ -22,7 +22,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 SEEDS = ("0", "1", "2")
 
-# Run in each subprocess: build the models, print {model: sha256 of C, of NumPy source}.
+# Run in each subprocess: build the models, print {model: sha256 of C, C without Jacobian, NumPy source}.
 SCRIPT = r'''
 import hashlib, json, sys
 import numpy as np
@@ -108,7 +108,8 @@ out = {}
 for build in (pendulum2, bridge, two_inertias, urdf_tree):
     system = compile_model(build())
     kinds = ["block" if isinstance(st, Block) else "assign" for st in system.program]
-    texts = [generate_c(system), generate_python(system).source]
+    # the cache keys the library by the C text; compile_c_model builds it without the Jacobian
+    texts = [generate_c(system), generate_c(system, jacobian=False), generate_python(system).source]
     out[build.__name__] = [hashlib.sha256(t.encode()).hexdigest() for t in texts] + [
         kinds.count("block"), any(str(e.owner).startswith("dot(") for e in system.equations)]
 print(json.dumps(out))
@@ -130,13 +131,13 @@ def programs() -> dict:
 
 def test_models_cover_loops_and_derivative_causality(programs):
     first = programs[SEEDS[0]]
-    assert first["bridge"][2] >= 1, "bridge should have an algebraic loop"
-    assert first["pendulum2"][2] >= 1, "pendulum2 should have a mass-matrix block"
-    assert first["urdf_tree"][3], "urdf_tree should have time-differentiated (dot) equations"
+    assert first["bridge"][3] >= 1, "bridge should have an algebraic loop"
+    assert first["pendulum2"][3] >= 1, "pendulum2 should have a mass-matrix block"
+    assert first["urdf_tree"][4], "urdf_tree should have time-differentiated (dot) equations"
 
 
 @pytest.mark.parametrize("model", ["pendulum2", "bridge", "two_inertias", "urdf_tree"])
-@pytest.mark.parametrize("which", [0, 1], ids=["c", "numpy"])
+@pytest.mark.parametrize("which", [0, 1, 2], ids=["c", "c-nojac", "numpy"])
 def test_same_text_for_every_hash_seed(programs, model, which):
     texts = {seed: programs[seed][model][which] for seed in SEEDS}
     assert len(set(texts.values())) == 1, f"{model}: generated source differs across PYTHONHASHSEED {texts}"
