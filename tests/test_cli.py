@@ -324,8 +324,13 @@ def test_check_bundled_examples(path):
         assert "ok" in p.stdout
 
 
+#: the other 50/56-DOF robots cost minutes each here (C build, draw of ~2000 elements);
+#: tests/test_robots.py simulates them, this test runs the CLI on assistant.bg for all of them
+_BIG_TWINS = {"mobile_manipulator_hands.bg", "mobile_manipulator_hands_motors.bg", "assistant_motors.bg"}
+
+
 def _robots():
-    return sorted(ROBOTS.glob("*.bg"))
+    return [p for p in sorted(ROBOTS.glob("*.bg")) if p.name not in _BIG_TWINS]
 
 
 @pytest.mark.slow
