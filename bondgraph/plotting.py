@@ -68,6 +68,22 @@ def _groups(names: Sequence[str], units: dict) -> list[tuple[str | None, list[st
     return [(k[1] if k[0] == "unit" else (units.get(k[1]) if units else None), groups[k]) for k in order]
 
 
+#: above this many outputs the default plot keeps the model's own (top-level) outputs
+MAX_DEFAULT_SIGNALS = 12
+
+
+def _default_names(result) -> list[str]:
+    """The outputs, or the states when there are none; for a big model whose library
+    components declare outputs of their own (``mm.base.wr.omega``), only the model's
+    top-level outputs (names without a dot), when it declares any."""
+    outputs = list(result.output_names)
+    if len(outputs) > MAX_DEFAULT_SIGNALS:
+        top = [n for n in outputs if "." not in n]
+        if top:
+            return top
+    return outputs or list(result.state_names) or [n for n in result.names]
+
+
 def plot_result(result, names: Sequence[str] | None = None, path=None, title: str | None = None):
     """Plot signals of a simulation result against time.
 
@@ -76,7 +92,9 @@ def plot_result(result, names: Sequence[str] | None = None, path=None, title: st
     result : SimulationResult
     names : sequence of str, optional
         Signals to plot; default: the outputs, or the states when the model
-        declares no outputs.
+        declares no outputs.  With more than :data:`MAX_DEFAULT_SIGNALS`
+        outputs, only the model's own top-level outputs (names without a dot)
+        are plotted by default, not those of its library components.
     path : str or Path, optional
         Save the figure there; the suffix (``.png``, ``.svg``, ``.pdf``)
         picks the format.
@@ -90,8 +108,7 @@ def plot_result(result, names: Sequence[str] | None = None, path=None, title: st
     from .errors import SimulationError
 
     if names is None:
-        names = list(result.output_names) or list(result.state_names) or \
-            [n for n in result.names]
+        names = _default_names(result)
     names = list(names)
     missing = [n for n in names if n not in result]
     if missing:
@@ -107,6 +124,9 @@ def plot_result(result, names: Sequence[str] | None = None, path=None, title: st
     if shared:
         groups = [(None, names)]
     fig, axes = _figure(len(groups), interactive=path is None)
+    longest = max((len(m) for _, m in groups), default=0)
+    if longest > 8:  # room for the legends beside the axes
+        fig.set_size_inches(8 + 2.2 * ((longest + 19) // 20), fig.get_size_inches()[1] + 0.12 * min(longest, 20))
     t = result.time
     for ax, (unit, members) in zip(axes, groups):
         for n in members:
@@ -121,7 +141,11 @@ def plot_result(result, names: Sequence[str] | None = None, path=None, title: st
             ax.set_ylabel(members[0])
         ax.grid(True, alpha=0.3)
         if len(members) > 1 or unit or shared:
-            ax.legend(loc="best", fontsize="small", frameon=False)
+            if len(members) > 8:  # many signals: a legend beside the axes, in columns
+                ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="x-small", frameon=False,
+                          ncol=(len(members) + 19) // 20)
+            else:
+                ax.legend(loc="best", fontsize="small", frameon=False)
     axes[-1].set_xlabel("time [s]")
     if len(t):
         axes[-1].set_xlim(t[0], t[-1])

@@ -238,3 +238,28 @@ def test_plot_unknown_signal():
     result = simulate(compile_model(rlc()), 0.1, backend="numpy")
     with pytest.raises(BondGraphError, match="no such signal"):
         result.plot(names=["nope"])
+
+
+def test_plot_of_a_big_model_shows_its_own_outputs(tmp_path):
+    """More than MAX_DEFAULT_SIGNALS outputs: the default plot keeps the top-level
+    ones, not those of the library components (``cell[2].v``), with legends that
+    fit beside the axes."""
+    from bondgraph.lang import load_model
+    from bondgraph.plotting import MAX_DEFAULT_SIGNALS
+    from bondgraph.simulate import simulate
+
+    src = tmp_path / "cells.bg"
+    src.write_text(
+        'component Cell {\n    param k = 1\n    C c = 1\n    R r = k\n    1 j\n    j -> c\n    j -> r\n'
+        '    port p : electrical = j\n    output v = effort(c)\n    output i = flow(r)\n}\n'
+        'model Cells {\n    Se src = 1\n    0 s\n    src -> s\n'
+        '    for k in 1..8 {\n        Cell cell[k](k = k)\n        s -> cell[k].p\n    }\n'
+        '    output v_src = effort(s)\n    output v1 = cell[1].v\n}\n', encoding="utf-8")
+    system = compile_model(load_model(src))
+    result = simulate(system, 0.5, backend="numpy")
+    assert len(result.output_names) > MAX_DEFAULT_SIGNALS          # 16 nested + 2 own
+    fig = result.plot(path=tmp_path / "cells.png")
+    plotted = [ln.get_label() for ax in fig.axes for ln in ax.get_lines()]
+    assert sorted(plotted) == ["v1", "v_src"]
+    every = result.plot(names=result.output_names)                  # all, when asked for
+    assert len([ln for ax in every.axes for ln in ax.get_lines()]) == len(result.output_names)
