@@ -66,7 +66,10 @@ from pathlib import Path
 import numpy as np
 
 ROOT = Path(__file__).resolve().parents[2]
-sys.path.insert(0, str(ROOT))
+if __name__ == "__main__":
+    # run as a script from a checkout; imported by tests (test_c_split), the installed
+    # package, which a checkout on sys.path would shadow (tests/test_install.py)
+    sys.path.insert(0, str(ROOT))
 
 SEED = 4
 
