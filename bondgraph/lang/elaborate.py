@@ -203,6 +203,7 @@ class FileCtx:
     components: dict[str, tuple[ast.Component, "FileCtx"]] = field(default_factory=dict)
     values: dict[str, tuple[Any, Any]] = field(default_factory=dict)
     dirs: list[Path] = field(default_factory=list)
+    failed_imports: int = 0  # imports that failed: unknown components are then not reported again
 
 
 @dataclass(eq=False)
@@ -217,10 +218,12 @@ class Scope:
     ports: dict[str, PortInfo] = field(default_factory=dict)
     outputs: dict[str, tuple[Any, Any]] = field(default_factory=dict)
     decl_spans: dict[str, SourceSpan | None] = field(default_factory=dict)
+    decl_kinds: dict[str, str] = field(default_factory=dict)  # "parameter", "element", ...: for messages
     loop_depth: int = 0
     inputs: dict[str, SourceSpan | None] = field(default_factory=dict)       # every input declared
     free_inputs: dict[str, SourceSpan | None] = field(default_factory=dict)  # those no argument bound
     span: SourceSpan | None = None  # the statement that made this instance
+    incomplete: bool = False  # errors were reported inside: a missing member is not reported again
 
     @property
     def label(self) -> str:
@@ -424,12 +427,27 @@ class Elaborator:
         self.iterations = 0
 
     # ---------------------------------------------------------------- errors
+    def _check_bond_name(self, model: Model, bond) -> None:
+        """A bond between two junctions or two-ports is named ``b<index>`` and its
+        variables ``b<index>.e``/``.f``; an element of that name would share them."""
+        el = model.elements.get(bond.name)
+        if el is None or el is bond.tail.element or el is bond.head.element:
+            return
+        self.error(f"element '{bond.name}' (defined at {el.span}) has the name of the bond "
+                   f"'{bond.name}' made here ({bond.tail.element.name} -> {bond.head.element.name}): a bond "
+                   f"between junctions or two-ports is named b<number>, and its effort and flow "
+                   f"'{bond.name}.e', '{bond.name}.f' would be the element's; rename the element",
+                   bond.span)
+
     def error(self, message: str, span: SourceSpan | None, path: str | None = None) -> None:
         self.diags.append(Diagnostic(message, span, "error", path))
 
     def fail(self, message: str, span: SourceSpan | None, path: str | None = None):
         self.error(message, span, path)
         raise _Fail()
+
+    def _n_errors(self) -> int:
+        return sum(1 for d in self.diags if d.severity == "error")
 
     # ----------------------------------------------------------------- files
     def load_file(self, path: Path, span: SourceSpan | None = None) -> FileCtx | None:
@@ -484,10 +502,23 @@ class Elaborator:
         return ctx
 
     def _import(self, ctx: FileCtx, item: ast.Import) -> None:
+        n_errors = self._n_errors()
+        try:
+            self._import_file(ctx, item)
+        finally:
+            if self._n_errors() > n_errors:
+                ctx.failed_imports += 1
+
+    def _import_file(self, ctx: FileCtx, item: ast.Import) -> None:
         rel = item.name if item.is_file else item.name.replace(".", "/") + ".bg"
         if not rel.endswith(".bg"):
             # never open (and so never quote) a file that is not a model: import "/etc/passwd"
-            self.error(f"cannot import '{rel}': only .bg files can be imported", item.span)
+            hint = ""
+            if "." not in Path(rel).name and find_file(rel + ".bg", ctx.dirs) is not None:
+                hint = f"; did you mean import \"{rel}.bg\"" + (
+                    f" (or import {rel.replace('/', '.')})" if re.fullmatch(r"[A-Za-z_]\w*(/[A-Za-z_]\w*)*", rel)
+                    else "") + "?"
+            self.error(f"cannot import '{rel}': only .bg files can be imported{hint}", item.span)
             return
         found = find_file(rel, ctx.dirs)
         if found is None:
@@ -579,10 +610,12 @@ class Elaborator:
         self.inst_stack.append(comp.name)
         scope = Scope(prefix, comp, file, ChainMap({}, file.values), span=span)
         args = dict(args or {})
+        n_errors = self._n_errors()
         try:
             self.exec_block(comp.body, scope, args)
         finally:
             self.inst_stack.pop()
+            scope.incomplete = scope.incomplete or self._n_errors() > n_errors
         self._check_unbound_inputs(scope)
         for name, (arg, _, _) in args.items():
             known = [s.name for s in comp.body if isinstance(s, (ast.Param, ast.Input))]
@@ -614,7 +647,7 @@ class Elaborator:
             try:
                 self.exec_stmt(st, scope, args)
             except _Fail:
-                pass
+                scope.incomplete = True
             except RecursionError:
                 self.error("expression nested too deeply", st.span)
 
@@ -624,24 +657,41 @@ class Elaborator:
         meth(st, scope, args)
 
     # -- names
-    def _declare_value(self, values, name: str, val, span, scope: Scope | None) -> None:
+    def _duplicate(self, scope: Scope | None, name: str, kind: str, span) -> None:
+        """A located "duplicate name" error that names both definitions."""
+        prev = scope.decl_spans.get(name) if scope is not None else None
+        first = scope.decl_kinds.get(name) if scope is not None else None
+        where = f" (first defined at {prev})" if prev else ""
+        what = ""
+        if first:
+            what = f": {_a(kind)} here and {_a(first)} there; rename one of them"
+        self.error(f"duplicate name '{name}'{where}{what}", span)
+
+    def _remember(self, scope: Scope | None, name: str, kind: str, span) -> None:
+        if scope is not None and name not in scope.decl_kinds:
+            scope.decl_spans.setdefault(name, span)
+            scope.decl_kinds[name] = kind
+
+    def _declare_value(self, values, name: str, val, span, scope: Scope | None,
+                       kind: str = "value") -> None:
         layer = values.maps[0] if isinstance(values, ChainMap) else values
-        if name in layer or (scope is not None and name in scope.members):
-            self.error(f"duplicate name '{name}'", span)
+        if name in layer or (scope is not None and (name in scope.members or name in scope.ports)):
+            self._duplicate(scope, name, kind, span)
             return
         if name in CONSTANTS or name == "t":
             self.error(f"'{name}' is a built-in name and cannot be redefined", span)
             return
         layer[name] = val
+        if scope is not None and layer is scope.values.maps[-2 if len(scope.values.maps) > 1 else 0]:
+            self._remember(scope, name, kind, span)
 
-    def _declare_member(self, scope: Scope, name: str, obj, span) -> bool:
-        if name in scope.members or any(name in m for m in scope.values.maps[:-1]):
-            prev = scope.decl_spans.get(name)
-            where = f" (first defined at {prev})" if prev else ""
-            self.error(f"duplicate name '{name}'{where}", span)
+    def _declare_member(self, scope: Scope, name: str, obj, span, kind: str = "element") -> bool:
+        if name in scope.members or name in scope.ports or any(name in m for m in scope.values.maps[:-1]):
+            self._duplicate(scope, name, kind, span)
             return False
         scope.members[name] = obj
         scope.decl_spans[name] = span
+        scope.decl_kinds[name] = kind
         return True
 
     def inst_name(self, n: ast.InstName, scope: Scope) -> str:
@@ -657,7 +707,7 @@ class Elaborator:
         except _Fail:
             scope.values.maps[0][st.name] = (POISON, None)
             raise
-        self._declare_value(scope.values, st.name, val, st.span, scope)
+        self._declare_value(scope.values, st.name, val, st.span, scope, "'let' value")
 
     def st_Data(self, st: ast.Data, scope: Scope, args) -> None:
         bound = args.pop(st.name, None)
@@ -666,9 +716,10 @@ class Elaborator:
             if not isinstance(val, DataNode):
                 self.fail(f"'{st.name}' of '{scope.comp.name}' is a data table; pass a table "
                           f"(a 'data' name or one of its fields), not a value", arg.span)
-            self._declare_value(scope.values, st.name, (val, None), st.span, scope)
+            self._declare_value(scope.values, st.name, (val, None), st.span, scope, "data table")
             return
-        self._declare_value(scope.values, st.name, self._load_data(scope.file, st), st.span, scope)
+        self._declare_value(scope.values, st.name, self._load_data(scope.file, st), st.span, scope,
+                            "data table")
 
     def _declared_dim(self, unit: ast.UnitDecl | None):
         return Dimension(unit.dim) if unit is not None else None
@@ -760,7 +811,7 @@ class Elaborator:
             self._declare_value(scope.values, st.name,
                                 self._make_param(path, val, st, dim, span,
                                                  bound=ov is None and bound is not None),
-                                st.span, scope)
+                                st.span, scope, "parameter")
         except _Fail:
             scope.values.maps[0].setdefault(st.name, (POISON, None))
             raise
@@ -806,7 +857,7 @@ class Elaborator:
                 if st.unit is not None and isinstance(dim, Dimension) and dim != Dimension(st.unit.dim):
                     self.fail(f"unit mismatch: input '{st.name}' is declared [{st.unit.text}] "
                               f"but the value is in {_fmt_dim(dim)}", arg.span)
-                self._declare_value(scope.values, st.name, (val, dim), st.span, scope)
+                self._declare_value(scope.values, st.name, (val, dim), st.span, scope, "input")
                 return
             default = None  # no default: Model.input records it, the simulator warns when unset
             dim = self._declared_dim(st.unit)
@@ -819,7 +870,7 @@ class Elaborator:
             unit = _written_unit(st, dim)
             sym = sp.Symbol(path, real=True)
             self.inputs[path] = (default, unit, st.doc, st.span)
-            self._declare_value(scope.values, st.name, (sym, dim), st.span, scope)
+            self._declare_value(scope.values, st.name, (sym, dim), st.span, scope, "input")
         except _Fail:
             scope.values.maps[0].setdefault(st.name, (POISON, None))
             raise
@@ -842,9 +893,12 @@ class Elaborator:
                           f"{target.domain}", st.span)
             target.domain = domain
         info = PortInfo(st.name, domain, dim, target, st.span, scope.label)
-        if st.name in scope.ports or st.name in scope.members:
-            self.fail(f"duplicate name '{st.name}'", st.span)
+        if (st.name in scope.ports or st.name in scope.members
+                or any(st.name in m for m in scope.values.maps[:-1])):
+            self._duplicate(scope, st.name, "port", st.span)
+            raise _Fail()
         scope.ports[st.name] = info
+        self._remember(scope, st.name, "port", st.span)
         self.ports.append(info)
 
     def port_type(self, pt: ast.PortType | None, scope: Scope) -> tuple[str | None, int | None]:
@@ -886,6 +940,8 @@ class Elaborator:
                 scope.members.setdefault(nm, POISON)
             except _Fail:
                 pass
+            if scope.file.failed_imports:
+                raise _Fail()  # most likely defined in the file that failed to import: said already
             self.fail(f"unknown element or component '{name}'{hint}", st.kind_span)
 
     def _element(self, st: ast.Decl, scope: Scope) -> None:
@@ -1105,11 +1161,12 @@ class Elaborator:
                 failed.add(a.name)
                 continue
             args[a.name] = (a, v, d)
-        if name in scope.members:
-            self._declare_member(scope, name, None, st.name.span)
+        if name in scope.members or name in scope.ports or any(name in m for m in scope.values.maps[:-1]):
+            self._declare_member(scope, name, None, st.name.span, "instance")
             raise _Fail()
         scope.members[name] = POISON
         scope.decl_spans[name] = st.name.span
+        scope.decl_kinds[name] = "instance"
         child = self.instantiate(comp, file, scope.prefix + name + ".", args, st.span)
         for a in failed:  # bound in the text: not "left unbound" (no cascade of errors)
             child.free_inputs.pop(a, None)
@@ -1185,6 +1242,8 @@ class Elaborator:
                 obj = cur.ports[name]
             else:
                 cands = list(cur.members) + list(cur.ports)
+                if cur is not scope and cur.incomplete:
+                    raise _Fail()  # the instance had errors of its own, reported already
                 if cur is scope:
                     if name in scope.values:
                         self.fail(f"'{name}' is a value, not an element", r.span)
@@ -1309,13 +1368,14 @@ class Elaborator:
                 if isinstance(init, sp.MatrixBase):
                     self.fail("the initial value of a scalar integrator must be a scalar", st.init.span)
             if path in self.integrators or path in self.elems:
-                self.fail(f"duplicate name '{name}'", st.name.span)
+                self._duplicate(scope, name, "integrator", st.name.span)
+                raise _Fail()
             # the state is SI (its name is used in expressions): a unit with a factor
             # (``[mm]``, ``[deg]``) is reported as the SI unit of the numbers
             unit = _si_unit_text(st.unit) if st.unit is not None else None
             self.integrators[path] = (v, init, unit, st.span, ph)
             self._declare_value(scope.values.maps[-2] if len(scope.values.maps) > 1 else scope.values,
-                                name, (ph, self._declared_dim(st.unit)), st.name.span, scope)
+                                name, (ph, self._declared_dim(st.unit)), st.name.span, scope, "integrator")
         except _Fail:
             scope.values.maps[0].setdefault(name, (POISON, None))
             raise
@@ -1341,11 +1401,12 @@ class Elaborator:
             else:
                 ph = self._placeholder(f"sig {path}")
             if path in self.signal_defs or path in self.integrators or path in self.elems:
-                self.fail(f"duplicate name '{name}'", st.name.span)
+                self._duplicate(scope, name, "signal", st.name.span)
+                raise _Fail()
             unit = st.unit.text if st.unit is not None else None
             self.signal_defs[path] = (v, ph, unit, st.doc, st.span)
             dim = self._declared_dim(st.unit) if st.unit is not None else (d if isinstance(d, Dimension) else None)
-            self._declare_value(layer, name, (ph, dim), st.name.span, scope)
+            self._declare_value(layer, name, (ph, dim), st.name.span, scope, "signal")
         except _Fail:
             layer.setdefault(name, (POISON, None))
             raise
@@ -1538,6 +1599,8 @@ class Elaborator:
                 return m, None
             if e.attr in obj.ports:
                 return obj.ports[e.attr], None
+            if obj.incomplete:
+                raise _Fail()  # the instance had errors of its own, reported already
             cands = list(obj.outputs) + list(obj.values.maps[0]) + list(obj.members) + list(obj.ports)
             self.fail(f"'{obj.label}' has no member '{e.attr}'{_did_you_mean(e.attr, cands)}", e.span)
         if isinstance(obj, sp.MatrixBase) and e.attr == "T":
@@ -1907,9 +1970,11 @@ class Elaborator:
                 if head.kind in ("TF", "GY"):
                     head = head.ports[b.head_port]
                 ef = b.effort_from.model_el if b.effort_from is not None else None
-                model.bond(tail, head, span=b.span, effort_from=ef, fixed=b.fixed)
+                mb = model.bond(tail, head, span=b.span, effort_from=ef, fixed=b.fixed)
             except BondGraphError as e:
                 self.diags.extend(_respan(e, b.span))
+                continue
+            self._check_bond_name(model, mb)
         # sensors
         for s in self.sensors:
             el = s.elem.model_el
@@ -1975,6 +2040,12 @@ class Elaborator:
                 el.value = fix(el.value)
             el.initial = fix(el.initial)
         for path, (expr, unit, doc, sp_) in self.outputs.items():
+            if path in model.integrators:
+                # the state and the output would be two columns of one name in the results
+                self.error(f"output '{path}' has the name of the integrator '{path}' (defined at "
+                           f"{model.integrators[path].span}), whose state is a result of that name too; "
+                           f"rename the output", sp_)
+                continue
             try:
                 model.output(path, fix(expr), unit=unit, doc=doc, span=sp_)
             except BondGraphError as e:
@@ -2036,6 +2107,11 @@ def _respan(e: BondGraphError, span: SourceSpan | None) -> list[Diagnostic]:
     for d in e.diagnostics:
         out.append(Diagnostic(d.message, d.span or span, d.severity, d.path))
     return out
+
+
+def _a(kind: str) -> str:
+    """``"an element"``, ``"a parameter"``."""
+    return ("an " if kind[:1] in "aeiou" else "a ") + kind
 
 
 def _did_you_mean(name: str, candidates) -> str:

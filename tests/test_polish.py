@@ -1,0 +1,172 @@
+"""User-facing defects found by trying the tool as a new user (helper "polish").
+
+Each test pins one defect: it failed on the code before the fix.  Everything
+runs in-process through ``bondgraph.cli.main`` or the language API (no gcc;
+the NumPy backend where a simulation is needed).
+"""
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import pytest
+
+from bondgraph.cli import main
+from bondgraph.errors import BondGraphError, ElaborationError
+from bondgraph.lang import load_model_text
+
+REPO = Path(__file__).resolve().parents[1]
+LIBRARY = REPO / "library"
+
+
+def cli(capsys, *args):
+    """Run the CLI in-process: (exit code, stdout, stderr)."""
+    code = main([str(a) for a in args])
+    out, err = capsys.readouterr()
+    assert "Traceback" not in out + err
+    return code, out, err
+
+
+def write(tmp_path: Path, name: str, text: str) -> Path:
+    p = tmp_path / name
+    p.write_text(text)
+    return p
+
+
+# ------------------------------------------------------------- 1. name clashes
+CHAIN = """model M {
+    Se src = 1
+    1 j
+    0 k
+    R b2 = 3
+    C cap = 1
+    src -> j
+    j -> b2
+    j -> k
+    k -> cap
+}
+"""
+
+
+def test_element_named_like_a_junction_bond_is_a_located_error(tmp_path, capsys):
+    # bond 2 (j -> k) joins two junctions, so it is named 'b2': its effort 'b2.e' was
+    # the resistor's too, and the equation stage failed with an internal error
+    f = write(tmp_path, "clash.bg", CHAIN)
+    code, out, err = cli(capsys, "check", f)
+    assert code == 1
+    assert f"{f}:9:5: error: element 'b2' (defined at {f}:5:5) has the name of the bond 'b2'" in err
+    assert "internal error" not in err
+    assert "rename the element" in err
+
+
+BASE = """    Se src = 1
+    1 j
+    C c1 = 1
+    R r1 = 1
+    src -> j
+    j -> r1
+    j -> c1
+"""
+
+CLASHES = [
+    # (first statement, statement after BASE, line:col of the second, kinds)
+    ("param c1 = 2", "", "5:7", "an element here and a parameter there"),
+    ("input c1 = 2", "", "5:7", "an element here and an input there"),
+    ("let c1 = 2", "", "5:7", "an element here and a 'let' value there"),
+    ("", "port c1 : electrical = j", "10:5", "a port here and an element there"),
+    ("", "integrate c1 = 1", "10:15", "an integrator here and an element there"),
+    ("", "signal c1 = 1", "10:12", "a signal here and an element there"),
+    ("param a = 1", "A a()", "10:7", "an instance here and a parameter there"),
+    ("", "port p : electrical = j\n    R p = 1", "11:7", "an element here and a port there"),
+]
+
+
+@pytest.mark.parametrize("first, after, where, kinds", CLASHES)
+def test_name_clash_names_both_definitions(first, after, where, kinds):
+    text = ("component A {\n    1 ja\n    port p : electrical = ja\n}\n" if "A a" in after else "")
+    head = len(text.splitlines())
+    text += "model M {\n    " + (first or "# nothing") + "\n" + BASE + "    " + after + "\n}\n"
+    with pytest.raises(ElaborationError) as info:
+        load_model_text(text, "m.bg")
+    d = info.value.diagnostics[0]
+    line, col = (int(x) for x in where.split(":"))
+    assert (d.span.line, d.span.column) == (line + head, col), str(info.value)
+    assert "duplicate name" in d.message
+    assert "(first defined at m.bg:" in d.message  # the other definition, located
+    assert kinds in d.message
+
+
+def test_instance_named_like_a_parameter_was_accepted():
+    # 'a' read in an expression was the parameter, 'a.k' the instance: now an error
+    text = """component A {
+    param k = 1
+    1 ja
+    R r = k
+    ja -> r
+    port p : electrical = ja
+}
+model M {
+    param a = 1
+    A a()
+}
+"""
+    with pytest.raises(ElaborationError, match=r"duplicate name 'a' \(first defined at m.bg:9:5\)"):
+        load_model_text(text, "m.bg")
+
+
+def test_output_named_like_an_integrator_is_an_error():
+    # both were result columns 'x': the CSV and the final values kept only one of them
+    text = "model M {\n" + BASE + "    integrate x = 1\n    output x = 2*x + 1\n}\n"
+    with pytest.raises(ElaborationError) as info:
+        load_model_text(text, "m.bg")
+    d = info.value.diagnostics[0]
+    assert (d.span.line, d.span.column) == (10, 5)
+    assert "output 'x' has the name of the integrator 'x' (defined at m.bg:9:5)" in d.message
+
+
+# ------------------------------------------------------ 2. a failed import
+def test_import_without_suffix_is_one_error_with_a_hint(tmp_path, capsys):
+    upper = (REPO / "robots" / "upper_body.bg").read_text()
+    assert 'import "../library/mdh_chain.bg"' in upper
+    f = write(tmp_path, "ub.bg", upper.replace('import "../library/mdh_chain.bg"', 'import "mdh_chain"'))
+    code, out, err = cli(capsys, "check", f)
+    assert code == 1
+    errors = [ln for ln in err.splitlines() if ": error: " in ln]
+    assert len(errors) == 1, err  # was 38: every component of the file and every use of them
+    assert "cannot import 'mdh_chain': only .bg files can be imported" in errors[0]
+    assert 'did you mean import "mdh_chain.bg" (or import mdh_chain)?' in errors[0]
+
+
+def test_missing_import_suppresses_unknown_components(tmp_path):
+    text = 'import "nowhere.bg"\nmodel M {\n    Thing a()\n    Other b()\n    a.p -> b.p\n    output y = a.y\n}\n'
+    with pytest.raises(ElaborationError) as info:
+        load_model_text(text, str(tmp_path / "m.bg"))
+    msgs = [d.message for d in info.value.diagnostics]
+    assert len(msgs) == 1 and msgs[0].startswith("cannot find 'nowhere.bg' to import"), msgs
+
+
+def test_unknown_component_is_still_reported_without_a_failed_import():
+    with pytest.raises(ElaborationError, match="unknown element or component 'Thing'"):
+        load_model_text("model M {\n    Thing a()\n}\n", "m.bg")
+
+
+def test_errors_inside_an_instance_do_not_cascade_to_its_uses():
+    text = """component A {
+    1 ja
+    let k = undefined_k
+    R r = k
+    ja -> r
+    port p : electrical = ja
+    output y = k
+}
+model M {
+    Se s = 1
+    A a()
+    s -> a.p
+    output y = a.y
+}
+"""
+    with pytest.raises(ElaborationError) as info:
+        load_model_text(text, "m.bg")
+    msgs = [d.message for d in info.value.diagnostics]
+    assert msgs == ["undefined name 'undefined_k'"], msgs
