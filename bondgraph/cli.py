@@ -528,9 +528,65 @@ def _short(names: Sequence[str], limit: int = 12) -> str:
     return ", ".join(names[:limit]) + more
 
 
+def _library_components(path: str) -> list | None:
+    """The components of a file without a ``model`` block (a library), or None."""
+    from .lang import ast
+    from .lang.elaborate import load_module
+
+    module = load_module(_model_path(path))
+    own = [c for c in module.items if isinstance(c, ast.Component)]
+    if not own or any(c.is_model for c in own):
+        return None
+    return own
+
+
+def _check_library(args, progress: Progress, components: list) -> int:
+    """``bondgraph check LIBRARY.bg``: elaborate every component of a file that has
+    no ``model`` block; derive the equations of those that stand alone."""
+    from .errors import BondGraphError, CausalityError, EquationError
+    from .lang import ast
+
+    lines, errors = [], []
+    for comp in components:
+        ports = [st.name for st in comp.body if isinstance(st, ast.Port)]
+        try:
+            model = _load(args.file, progress, top=comp.name)
+        except BondGraphError as err:
+            errors.append(err)
+            continue
+        nb = len(model.bonds)
+        size = f"{len(model.elements)} elements, {nb} bond{'s' if nb != 1 else ''}"
+        try:
+            system = _compile(model, progress)
+        except (CausalityError, EquationError) as err:
+            if not ports:
+                errors.append(err)
+                continue
+            # a component is made to be bonded: with open ports, what sets its flows and
+            # efforts is outside it
+            lines.append(f"  {comp.name}: ok: {size}; ports {', '.join(ports)} (causality and "
+                         f"equations are checked in a model that bonds them)")
+            continue
+        n = len(system.states)
+        lines.append(f"  {comp.name}: ok: {size}, {n} state{'s' if n != 1 else ''}, equations derived")
+    for err in errors:
+        print(str(err), file=sys.stderr)
+    n = len(components)
+    status = "ok" if not errors else f"{len(errors)} of {n} with errors"
+    print(f"{args.file}: {status}: no top-level model; {n} component{'s' if n != 1 else ''} checked "
+          f"(check one as a model with --top NAME)", file=sys.stdout)
+    for line in lines:
+        print(line, file=sys.stdout)
+    return EXIT_ERROR if errors else EXIT_OK
+
+
 def cmd_check(args, progress: Progress) -> int:
     from .report import summary
 
+    if args.top is None:
+        components = _library_components(args.file)
+        if components is not None:
+            return _check_library(args, progress, components)
     model = _load(args.file, progress, top=args.top)
     system = _compile(model, progress)
     s = summary(system)
@@ -538,7 +594,10 @@ def cmd_check(args, progress: Progress) -> int:
     print(f"{args.file}: ok: model '{s['name']}': {s['elements']} elements, {s['bonds']} bonds", file=out)
     states = system.state_names
     print(f"  states ({len(states)}): {_short(states)}", file=out)
-    print(f"  inputs ({s['inputs']}): {_short(system.input_names)}", file=out)
+    print(f"  inputs ({s['inputs']}): {_short(s['input_names'])}", file=out)
+    if s["derived_inputs"]:
+        print(f"  input derivatives ({len(s['derived_inputs'])}, computed from the inputs for "
+              f"derivative causality): {_short(s['derived_inputs'])}", file=out)
     print(f"  parameters: {s['parameters']}", file=out)
     print(f"  outputs ({s['outputs']}): {_short(system.output_names)}", file=out)
     dc = s["derivative_causality"]

@@ -133,17 +133,22 @@ def _steps(system) -> list[dict]:
 def summary(system) -> dict:
     """Counts and structural facts used by ``bondgraph check``.
 
-    Returns a dict with ``states``, ``inputs``, ``parameters``, ``outputs``
-    (counts), ``derivative_causality`` (element names), ``virtual`` (names
+    Returns a dict with ``states``, ``inputs`` (the model's own inputs),
+    ``parameters``, ``outputs`` (counts), ``input_names``, ``derived_inputs``
+    (the names ``der(u)`` of the input derivatives that derivative causality
+    needs; the simulator computes them, they are not inputs), ``derivative_causality`` (element names), ``virtual`` (names
     of generalised velocities/efforts), ``algebraic_loops`` (list of
     ``(size, linear, implicit, origins)``) and ``explicit`` (bool).
     """
     cg = system.causal_graph
     loops = [(b.size, bool(b.linear), _block_is_implicit(b), list(b.origins)) for b in system.blocks]
+    own, derived = _split_inputs(system)
     return {
         "name": system.name,
         "states": len(system.states),
-        "inputs": len(system.inputs),
+        "inputs": len(own),  # the model's own inputs; der(u) are in "derived_inputs"
+        "input_names": [i[0] for i in own],
+        "derived_inputs": [i[0] for i in derived],
         "parameters": len(system.parameters),
         "outputs": len(system.outputs),
         "elements": len(system.model.elements),

@@ -170,3 +170,78 @@ model M {
         load_model_text(text, "m.bg")
     msgs = [d.message for d in info.value.diagnostics]
     assert msgs == ["undefined name 'undefined_k'"], msgs
+
+
+# ------------------------------------------------- 3. der(u) is not an input
+DER_U = """model D {
+    input U [V] = 1 V
+    Se src = U
+    0 n
+    C c = 1e-3
+    R r = 10
+    src -> n
+    n -> c
+    n -> r
+    output i_c = flow(c)
+}
+"""
+
+
+def test_check_does_not_count_input_derivatives_as_inputs(tmp_path, capsys):
+    # C c sits on the effort of the source: derivative causality, so the equations need der(U)
+    f = write(tmp_path, "deru.bg", DER_U)
+    code, out, err = cli(capsys, "check", f)
+    assert code == 0, err
+    lines = out.splitlines()
+    assert "  inputs (1): U" in lines  # was "inputs (2): U, der(U)"
+    (der,) = [ln for ln in lines if "der(U)" in ln]
+    assert der.startswith("  input derivatives (1")
+    assert "  derivative causality: c" in lines
+
+
+def test_summary_separates_input_derivatives():
+    from bondgraph import compile_model
+    from bondgraph.report import summary
+
+    s = summary(compile_model(load_model_text(DER_U, "d.bg")))
+    assert (s["inputs"], s["input_names"], s["derived_inputs"]) == (1, ["U"], ["der(U)"])
+
+
+# ------------------------------------------- 4. check of a library file
+@pytest.mark.parametrize("name", sorted(p.name for p in LIBRARY.glob("*.bg")))
+def test_check_of_every_library_file_passes(name, capsys):
+    # mount.bg, revolute_joint.bg, dc_motor.bg, ejs.bg, finger.bg failed: their last
+    # component, with open ports, was checked as a model ("structurally singular")
+    code, out, err = cli(capsys, "-q", "check", LIBRARY / name)
+    assert code == 0, err
+    first = out.splitlines()[0]
+    n = sum(1 for ln in (LIBRARY / name).read_text().splitlines() if ln.startswith("component "))
+    assert first.startswith(f"{LIBRARY / name}: ok: no top-level model; {n} component")
+    assert len(out.splitlines()) == n + 1
+
+
+def test_check_of_a_library_reports_a_broken_component(tmp_path, capsys):
+    f = write(tmp_path, "lib.bg", """component Good {
+    1 j
+    R r = 1
+    j -> r
+    port p : electrical = j
+}
+component Bad {
+    1 j
+    R r = k_undefined
+    j -> r
+    port p : electrical = j
+}
+""")
+    code, out, err = cli(capsys, "check", f)
+    assert code == 1
+    assert f"{f}:9:11: error: undefined name 'k_undefined'" in err
+    assert "1 of 2 with errors: no top-level model; 2 components checked" in out
+    assert "  Good: ok: 2 elements, 1 bond, 0 states, equations derived" in out
+
+
+def test_check_top_still_checks_one_component_as_a_model(capsys):
+    code, out, err = cli(capsys, "check", LIBRARY / "wheel.bg", "--top", "Wheel")
+    assert code == 0, err
+    assert out.startswith(f"{LIBRARY / 'wheel.bg'}: ok: model 'Wheel'")
