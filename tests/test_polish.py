@@ -245,3 +245,47 @@ def test_check_top_still_checks_one_component_as_a_model(capsys):
     code, out, err = cli(capsys, "check", LIBRARY / "wheel.bg", "--top", "Wheel")
     assert code == 0, err
     assert out.startswith(f"{LIBRARY / 'wheel.bg'}: ok: model 'Wheel'")
+
+
+# ------------------------------------- 5. a unit written in the wrong place
+UNIT_AFTER_VALUE = [
+    # (statement, column of the bracket's content, fragment of the hint)
+    ("input U = 0 [V]", 18, "declare the unit after the name, 'input U [V] = 0', or write it after "
+                            "the number without brackets, '0 V'"),
+    ("param R = 10 [kOhm]", 19, "'param R [kOhm] = 10'"),
+    ("output y = flow(j) [A]", 25, "'output y [A] = ...'"),
+    ("integrate x = 1 init 0 [m]", 29, "'integrate x [m] = ...', or write it after the number"),
+    ("R r2 = 10 [kOhm]", 16, "write it after the number without brackets, '10 kOhm'"),
+]
+
+
+@pytest.mark.parametrize("stmt, col, hint", UNIT_AFTER_VALUE)
+def test_unit_in_brackets_after_a_value_gets_a_hint(stmt, col, hint):
+    # was "undefined name 'V'": [V] after a value is an index of it, V a name
+    text = f"model M {{\n    {stmt}\n    Se s = 1\n    1 j\n    R r = 1\n    s -> j\n    j -> r\n}}\n"
+    with pytest.raises(ElaborationError) as info:
+        load_model_text(text, "m.bg")
+    d = info.value.diagnostics[0]
+    assert (d.span.line, d.span.column) == (2, col)
+    assert "after a value is read as an index, not a unit" in d.message
+    assert hint in d.message, d.message
+
+
+def test_an_index_by_a_value_is_still_an_index():
+    text = ("model M {\n    let v = [1, 2, 3]\n    let m = 2\n    Se s = v[m]\n    1 j\n    R r = 1\n"
+            "    s -> j\n    j -> r\n}\n")
+    model = load_model_text(text, "m.bg")
+    assert float(model.elements["s"].value[0]) == 2.0
+
+
+@pytest.mark.parametrize("stmt, fragment", [
+    ("input U : V = 1", "the unit of an input is declared in brackets after the name: 'input U [V] = ...'"),
+    ("param J(kg*m^2) = 1", "the unit of a parameter is declared in brackets after the name: "
+                            "'param J [kg*m^2] = ...'"),
+])
+def test_unit_after_a_colon_or_in_parentheses_gets_a_hint(stmt, fragment):
+    from bondgraph.errors import BgSyntaxError
+
+    with pytest.raises(BgSyntaxError) as info:
+        load_model_text(f"model M {{\n    {stmt}\n}}\n", "m.bg")
+    assert fragment in info.value.diagnostics[0].message

@@ -424,6 +424,7 @@ class Elaborator:
         self.n_instances = 0
         self._counter = 0
         self.current_span: SourceSpan | None = None
+        self.current_stmt: ast.Stmt | None = None
         self.iterations = 0
 
     # ---------------------------------------------------------------- errors
@@ -653,6 +654,7 @@ class Elaborator:
 
     def exec_stmt(self, st: ast.Stmt, scope: Scope, args: dict) -> None:
         self.current_span = st.span  # where a RecursionError, if any, is reported
+        self.current_stmt = st  # for hints
         meth = getattr(self, "st_" + type(st).__name__)
         meth(st, scope, args)
 
@@ -1284,22 +1286,7 @@ class Elaborator:
         if self._integer_index(last, scope):
             return st
 
-        def text_of(e) -> str | None:
-            if isinstance(e, ast.Name):
-                return e.name
-            if isinstance(e, ast.Number) and float(e.value).is_integer():
-                return e.text
-            if isinstance(e, ast.UnaryOp) and e.op == "-" and isinstance(e.operand, ast.Number):
-                inner = text_of(e.operand)
-                return None if inner is None else "-" + inner
-            if isinstance(e, ast.BinOp) and e.op in ("*", "/", "^"):
-                a, b = text_of(e.left), text_of(e.right)
-                if a is None or b is None or (e.op != "^" and not isinstance(e.right, (ast.Name, ast.BinOp))):
-                    return None
-                return f"{a}{e.op}{b}"
-            return None
-
-        text = text_of(last)
+        text = _unit_text(last)
         if text is None:
             return st
         try:
@@ -1313,6 +1300,35 @@ class Elaborator:
             return st
         decl = ast.UnitDecl(text, u.factor, u.dim.exps, span=last.span)
         return dataclasses.replace(st, name=ast.InstName(name.base, name.indices[:-1], span=name.span), unit=decl)
+
+    def _check_bracketed_unit(self, e: ast.Index, scope: Scope) -> None:
+        """``input U = 0 [V]``: a unit in brackets after a value reads as an index of it."""
+        if len(e.indices) != 1 or isinstance(e.obj, ast.Name) and e.obj.name not in scope.values:
+            return  # (an element or instance name such as link[i] is resolved by the caller)
+        text = _unit_text(e.indices[0])
+        if text is None or not _names_in(e.indices[0]) or any(n.name in scope.values or n.name in scope.members or n.name in CONSTANTS
+                               or n.name == "t" for n in _names_in(e.indices[0])):
+            return
+        try:
+            parse_unit(text)
+        except UnitError:
+            return
+        hints = []
+        st = self.current_stmt
+        kw = {ast.Param: "param", ast.Input: "input", ast.Output: "output", ast.Integrate: "integrate",
+              ast.Signal: "signal"}.get(type(st))
+        if kw is not None and getattr(st, "unit", None) is None:
+            name = st.name if isinstance(st.name, str) else st.name.base
+            value = _shown(e.obj) if isinstance(st, (ast.Param, ast.Input)) else "..."
+            hints.append(f"declare the unit after the name, '{kw} {name} [{text}] = {value}'")
+        if isinstance(e.obj, ast.Number):
+            hints.append(f"write it after the number without brackets, '{e.obj.text} {text}'")
+        elif not hints:
+            hints.append(f"multiply by a quantity, '{_shown(e.obj)} * 1 {text}'")
+        first = _names_in(e.indices[0])[0].name
+        self.fail(f"[{text}] after a value is read as an index, not a unit (undefined name '{first}'); "
+                  + ", or ".join(hints),
+                  e.indices[0].span)
 
     def _integer_index(self, e, scope: Scope) -> bool:
         """Whether the bracket ``e`` after a name is an integer: a number, or one name
@@ -1610,6 +1626,7 @@ class Elaborator:
         self.fail(f"'.{e.attr}' cannot be applied here", e.span)
 
     def ev_Index(self, e: ast.Index, scope: Scope):
+        self._check_bracketed_unit(e, scope)
         # name interpolation: link[i] names an element or instance
         if isinstance(e.obj, ast.Name) and e.obj.name not in scope.values and len(e.indices) == 1:
             name = f"{e.obj.name}[{self.const_int(e.indices[0], scope)}]"
@@ -2107,6 +2124,32 @@ def _respan(e: BondGraphError, span: SourceSpan | None) -> list[Diagnostic]:
     for d in e.diagnostics:
         out.append(Diagnostic(d.message, d.span or span, d.severity, d.path))
     return out
+
+
+def _unit_text(e) -> str | None:
+    """The text of an expression that may be a unit written in brackets (``[rad/s]``)."""
+    if isinstance(e, ast.Name):
+        return e.name
+    if isinstance(e, ast.Number) and float(e.value).is_integer():
+        return e.text
+    if isinstance(e, ast.UnaryOp) and e.op == "-" and isinstance(e.operand, ast.Number):
+        inner = _unit_text(e.operand)
+        return None if inner is None else "-" + inner
+    if isinstance(e, ast.BinOp) and e.op in ("*", "/", "^"):
+        a, b = _unit_text(e.left), _unit_text(e.right)
+        if a is None or b is None or (e.op != "^" and not isinstance(e.right, (ast.Name, ast.BinOp))):
+            return None
+        return f"{a}{e.op}{b}"
+    return None
+
+
+def _shown(e) -> str:
+    """Short source-like text of a value for a hint (a number as written, else '...')."""
+    if isinstance(e, ast.Number):
+        return e.text
+    if isinstance(e, ast.Name):
+        return e.name
+    return "..."
 
 
 def _a(kind: str) -> str:

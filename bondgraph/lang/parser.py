@@ -185,7 +185,19 @@ def _exp(c: _Ctx, *names: str) -> bool:
 
 _START_STMT = {"NAME", "NUMBER"}
 
+
+def _written_unit(after: str) -> str:
+    """The unit the user wrote after ``:`` or ``(`` (``input U : V = 1``), or a placeholder."""
+    m = re.match(r"[:(]\s*([^\s=()\[\]\"]+)", after)
+    return m.group(1) if m else "unit"
+
 TYPICAL_MISTAKES: list[Mistake] = [
+    Mistake("unit-not-in-brackets",
+            lambda c: c.token_text in (":", "(") and re.search(r"\b(param|input)\s+\w+\s*$", c.before) is not None,
+            lambda c: f"the unit of {'an input' if 'input' in c.before else 'a parameter'} is declared in "
+                      f"brackets after the name: '{c.before.strip()} [{_written_unit(c.after)}] = ...' "
+                      f"('{c.token_text}' is not allowed here)",
+            ("model M {\n  input U : V = 1\n}", "model M {\n  param R(Ohm) = 1\n}")),
     Mistake("fat-arrow",
             lambda c: c.token_text in ("=", "=>") and c.after.startswith(("=>", "= >")),
             lambda c: "'=>' is not a bond arrow; write '->' (the half-arrow points where power flows)",
