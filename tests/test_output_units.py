@@ -100,7 +100,8 @@ def test_an_integer_bracket_stays_an_index():
     units = {n: u for n, _e, u in system.outputs}
     # an integer (a number, a loop variable, an integer parameter) is an index ...
     assert set(units) == {"q[1]", "p[1]", "p[2]", "z[1]", "z[2]", "tail[2]", "hours"}
-    assert units["q[1]"] is None and units["tail[2]"] is None
+    # (their unit is that of the translational flow they read, not a unit "1" or "N")
+    assert units["q[1]"] == units["tail[2]"] == "m/s"
     # ... a name of another value ('h' = 0.5) is the unit it spells (hours)
     assert units["z[1]"] == units["z[2]"] == "mm/s" and units["hours"] == "h"
     result = simulate(system, 0.5, step=0.25, backend="numpy")

@@ -289,3 +289,47 @@ def test_unit_after_a_colon_or_in_parentheses_gets_a_hint(stmt, fragment):
     with pytest.raises(BgSyntaxError) as info:
         load_model_text(f"model M {{\n    {stmt}\n}}\n", "m.bg")
     assert fragment in info.value.diagnostics[0].message
+
+
+# --------------------------- 6. outputs without a bracket: the unit of what they read
+def test_library_outputs_get_the_unit_of_their_domain():
+    from bondgraph.lang import load_model
+
+    model = load_model(str(REPO / "robots" / "dc_motor.bg"))
+    units = {n: o.unit for n, o in model.outputs.items()}
+    # library/dc_motor.bg: `output i = flow(je)` on `1 je : electrical`, and so on (was None)
+    assert units["motor.i"] == "A"
+    assert units["motor.omega_m"] == units["motor.omega_load"] == "rad/s"
+    # the model's own declared units are unchanged
+    assert units["i"] == "A" and units["omega_load"] == "rad/s"
+
+
+def test_output_of_an_integrator_declared_in_rad_is_in_rad_not_1():
+    from bondgraph.lang import load_model
+
+    model = load_model(str(REPO / "robots" / "finger.bg"))
+    # mdh_chain.bg: `output q[i] = joint[i].q`, revolute_joint.bg: `integrate q [rad] = ...`
+    assert model.outputs["finger.chain.q[1]"].unit == "rad"  # was "1"
+    assert model.outputs["finger.chain.w[1]"].unit == "rad/s"  # was None
+    assert model.outputs["finger.chain.link[1].v_com[0]"].unit == "m/s"
+
+
+@pytest.mark.parametrize("domain, what, unit", [
+    ("electrical", "effort", "V"), ("rotational", "effort", "N*m"), ("translational", "flow", "m/s"),
+    ("hydraulic", "effort", "Pa"), ("", "flow", None),
+])
+def test_sensor_output_unit_follows_the_domain(domain, what, unit):
+    typ = f" : {domain}" if domain else ""
+    text = (f"model M {{\n    Sf s = 1\n    0 n{typ}\n    R r = 2\n    s -> n\n    n -> r\n"
+            f"    output y = {what}(r)\n    output z = 2*{what}(r)\n}}\n")
+    model = load_model_text(text, "m.bg")
+    assert model.outputs["y"].unit == unit
+    assert model.outputs["z"].unit is None  # only a value that is exactly the sensor
+
+
+def test_simulate_shows_the_inferred_units(capsys):
+    code, out, err = cli(capsys, "-q", "simulate", REPO / "robots" / "dc_motor.bg", "--stop", "0.01",
+                         "--backend", "numpy", "--input", "U=12")
+    assert code == 0, err
+    lines = {ln.split()[0]: ln.split()[1:] for ln in out.splitlines()[2:]}
+    assert lines["motor.omega_m"][1] == "rad/s" and lines["motor.i"][1] == "A"

@@ -425,9 +425,43 @@ class Elaborator:
         self._counter = 0
         self.current_span: SourceSpan | None = None
         self.current_stmt: ast.Stmt | None = None
+        self.undeclared_units: set[str] = set()  # outputs written without a unit
         self.iterations = 0
 
     # ---------------------------------------------------------------- errors
+    def _inferred_units(self, model: Model) -> Callable[[Any], str | None]:
+        """The unit of an output written without one, when its value is exactly a
+        sensor (``output omega = flow(jm)``, or an instance's such output read as
+        ``motor.omega``) of an element whose domain is known, or an integrator with
+        a unit: the SI unit of the domain's flow, effort, or C/I state."""
+        from ..equations import STATE_UNITS, infer_domains
+
+        try:
+            domains = infer_domains(model)
+        except Exception:  # noqa: BLE001 - a display unit only; the model's own errors come later
+            domains = {}
+        units: dict = {}
+        for s in self.sensors:
+            el = s.elem.model_el
+            dom = domains.get(el) if el is not None else None
+            if dom is None:
+                continue
+            key = ("velocity" if s.what == "flow" else "effort", dom) if s.what != "state" else (el.kind, dom)
+            unit = STATE_UNITS.get(key)
+            if unit is not None:
+                for ph in (s.symbol if isinstance(s.symbol, sp.MatrixBase) else [s.symbol]):
+                    units[ph] = unit
+        for _path, (_v, _init, unit, _sp, ph) in self.integrators.items():
+            if unit:
+                for p in (ph if isinstance(ph, sp.MatrixBase) else [ph]):
+                    units[p] = unit
+
+        def unit_of(expr) -> str | None:
+            entries = list(expr) if isinstance(expr, sp.MatrixBase) else [expr]
+            found = {units.get(e) if isinstance(e, sp.Symbol) else None for e in entries}
+            return found.pop() if len(found) == 1 else None
+        return unit_of
+
     def _check_bond_name(self, model: Model, bond) -> None:
         """A bond between two junctions or two-ports is named ``b<index>`` and its
         variables ``b<index>.e``/``.f``; an element of that name would share them."""
@@ -1442,6 +1476,8 @@ class Elaborator:
         # the output's number is in its declared unit: [mm/s] divides the SI value by 1e-3
         shown = v / sp.Float(st.unit.factor) if st.unit is not None and st.unit.factor != 1.0 else v
         self.outputs[path] = (shown, unit, st.doc, st.span)
+        if st.unit is None:
+            self.undeclared_units.add(path)  # the unit (if any) comes from the value: see build()
         scope.outputs[name] = (v, d)  # read as ``inst.name`` in an expression: SI, like every value
 
     def st_For(self, st: ast.For, scope: Scope, args) -> None:
@@ -2056,7 +2092,10 @@ class Elaborator:
             if el.value is not None:
                 el.value = fix(el.value)
             el.initial = fix(el.initial)
+        inferred = self._inferred_units(model)
         for path, (expr, unit, doc, sp_) in self.outputs.items():
+            if path in self.undeclared_units:
+                unit = inferred(expr) or unit  # 'rad/s' of a rotational flow; 'rad', not '1', of [rad]
             if path in model.integrators:
                 # the state and the output would be two columns of one name in the results
                 self.error(f"output '{path}' has the name of the integrator '{path}' (defined at "
