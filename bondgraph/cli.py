@@ -346,6 +346,19 @@ def _number_option(option: str, *, low: float | None = None, low_open: bool = Tr
     return convert
 
 
+_NO_TOLERANCE = "none"
+
+
+def _tolerance_option(text: str):
+    """``--tolerance``: a number in (0, 1), or ``none`` (no DefaultExperiment tolerance)."""
+    if text.strip().lower() == _NO_TOLERANCE:
+        return _NO_TOLERANCE
+    return _number_option("--tolerance", low=0.0, high=1.0)(text)
+
+
+_tolerance_option.__name__ = "--tolerance"
+
+
 def _solver_name(text: str) -> str:
     for name in SOLVERS:
         if text.strip().lower() == name.lower():
@@ -814,6 +827,9 @@ def cmd_draw(args, progress: Progress) -> int:
 
 
 def cmd_export_fmu(args, progress: Progress) -> int:
+    if args.step_size is not None and args.stop_time is not None and args.step_size > args.stop_time:
+        raise CliError(f"argument --step-size: must not be longer than --stop-time ({args.stop_time:g} s), "
+                       f"got {args.step_size:g}", EXIT_USAGE)
     out = _output_path(args.output, args.file, "-o", (".fmu",))
     if out.exists() and not args.force:
         raise CliError(f"-o {args.output}: the file exists already (pass --force to replace it)")
@@ -824,8 +840,16 @@ def cmd_export_fmu(args, progress: Progress) -> int:
     _check_param_units(model, params)
     _check_outputs([("-o", out)], _model_files(model, args.file))
     system = _compile(model, progress)
-    solver = {k: v for k, v in (("solver", args.cs_solver), ("rtol", args.rtol), ("atol", args.atol))
+    solver = {k: v for k, v in (("solver", args.cs_solver), ("rtol", args.rtol), ("atol", args.atol),
+                                ("max_step", args.max_step), ("stop_time", args.stop_time),
+                                ("step_size", args.step_size))
               if v is not None}
+    if args.tolerance is not None:
+        solver["tolerance"] = None if args.tolerance == _NO_TOLERANCE else args.tolerance
+    elif args.rtol is not None and args.fmi_type != "me":
+        progress.note(f"note: an importer's default Co-Simulation run uses the DefaultExperiment tolerance "
+                      f"(1e-8) instead of --rtol {args.rtol:g}; pass --tolerance {args.rtol:g} to make them "
+                      f"agree, or --tolerance none")
     with progress.step("building the FMU"):
         export_fmu(system, str(out), fmi_type=args.fmi_type, overwrite=args.force,
                    progress=None if progress.quiet else progress.note, **solver)
@@ -1013,6 +1037,15 @@ def build_parser() -> argparse.ArgumentParser:
                    metavar="R", help="default relative tolerance of the CS solver, 2.2e-14 <= R < 1")
     p.add_argument("--atol", type=_number_option("--atol", low=0.0), metavar="A",
                    help="default absolute tolerance of the CS solver, A > 0")
+    p.add_argument("--max-step", type=_number_option("--max-step", low=0.0, low_open=False, unit="s"),
+                   metavar="H", help="default largest step of the CS solver in s (default 0: no limit)")
+    p.add_argument("--tolerance", type=_tolerance_option, metavar="TOL",
+                   help="DefaultExperiment tolerance, the relative tolerance an importer uses when its "
+                        "user gives none (default 1e-8; 0 < TOL < 1; 'none' leaves it out)")
+    p.add_argument("--stop-time", type=_number_option("--stop-time", low=0.0, unit="s"), metavar="T",
+                   help="DefaultExperiment stop time in s, T > 0 (default: none)")
+    p.add_argument("--step-size", type=_number_option("--step-size", low=0.0, unit="s"), metavar="DT",
+                   help="DefaultExperiment step size in s, 0 < DT <= T (default: T/500 with --stop-time)")
     p.set_defaults(func=cmd_export_fmu)
 
     p = add("export-urdf", "write the kinematic and inertial tree of a mechanical model as URDF",

@@ -333,3 +333,85 @@ def test_simulate_shows_the_inferred_units(capsys):
     assert code == 0, err
     lines = {ln.split()[0]: ln.split()[1:] for ln in out.splitlines()[2:]}
     assert lines["motor.omega_m"][1] == "rad/s" and lines["motor.i"][1] == "A"
+
+
+# ------------------------------- 7. export-fmu: DefaultExperiment and CS options
+RC = REPO / "tests" / "cli_models" / "rc.bg"
+
+
+@pytest.fixture
+def captured_export(monkeypatch):
+    """Replace the FMU build by a recorder of its arguments (no gcc)."""
+    import bondgraph.export as export
+
+    calls = []
+
+    def fake_export_fmu(system, out, **kw):
+        calls.append(kw)
+        Path(out).write_bytes(b"not an fmu")
+        return Path(out)
+
+    monkeypatch.setattr(export, "export_fmu", fake_export_fmu)
+    return calls
+
+
+def test_export_fmu_passes_the_default_experiment_and_max_step(tmp_path, capsys, captured_export):
+    code, out, err = cli(capsys, "-q", "export-fmu", RC, "-o", tmp_path / "rc.fmu", "--tolerance", "1e-7",
+                         "--stop-time", "2s", "--step-size", "10ms", "--max-step", "0.1")
+    assert code == 0, err
+    (kw,) = captured_export
+    assert kw["tolerance"] == 1e-7 and kw["stop_time"] == 2.0 and kw["max_step"] == 0.1
+    assert abs(kw["step_size"] - 0.01) <= 1e-15
+
+
+def test_export_fmu_tolerance_none_leaves_it_out(tmp_path, capsys, captured_export):
+    code, out, err = cli(capsys, "-q", "export-fmu", RC, "-o", tmp_path / "rc.fmu", "--tolerance", "none")
+    assert code == 0, err
+    assert captured_export[0]["tolerance"] is None
+
+
+def test_export_fmu_defaults_are_those_of_export_fmu(tmp_path, capsys, captured_export):
+    code, out, err = cli(capsys, "export-fmu", RC, "-o", tmp_path / "rc.fmu", "--rtol", "1e-7")
+    assert code == 0, err
+    kw = captured_export[0]
+    assert not {"tolerance", "stop_time", "step_size", "max_step"} & set(kw)
+    # --rtol alone: an importer's default CS run would use the DefaultExperiment tolerance instead
+    assert "pass --tolerance 1e-07" in err
+
+
+@pytest.mark.parametrize("args, fragment", [
+    (["--tolerance", "1"], "argument --tolerance: must be a finite number > 0 and < 1, got 1"),
+    (["--tolerance", "nan"], "argument --tolerance: must be a finite number"),
+    (["--stop-time", "0"], "argument --stop-time: must be a finite number > 0, got 0"),
+    (["--stop-time", "2kg"], "argument --stop-time: must be a finite number > 0, got '2kg'"),
+    (["--step-size", "-1"], "argument --step-size: must be a finite number > 0, got -1"),
+    (["--stop-time", "1", "--step-size", "2"], "--step-size: must not be longer than --stop-time (1 s), got 2"),
+    (["--max-step", "inf"], "argument --max-step: must be a finite number >= 0"),
+])
+def test_export_fmu_bad_experiment_values_are_usage_errors(tmp_path, capsys, captured_export, args, fragment):
+    code, out, err = cli(capsys, "export-fmu", RC, "-o", tmp_path / "rc.fmu", *args)
+    assert code == 2
+    assert fragment in err
+    assert not captured_export and not (tmp_path / "rc.fmu").exists()
+
+
+@pytest.mark.slow
+def test_export_fmu_writes_the_default_experiment(tmp_path, capsys):
+    """A real build (gcc): the values reach modelDescription.xml and the _max_step start value."""
+    import shutil
+    import xml.etree.ElementTree as ET
+    import zipfile
+
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc is needed to build FMUs")
+    pytest.importorskip("fmpy")
+    fmu = tmp_path / "rc.fmu"
+    code, out, err = cli(capsys, "-q", "export-fmu", RC, "-o", fmu, "--fmi-type", "cs", "--tolerance", "1e-7",
+                         "--stop-time", "2", "--step-size", "0.01", "--max-step", "0.1")
+    assert code == 0, err
+    root = ET.fromstring(zipfile.ZipFile(fmu).read("modelDescription.xml"))
+    exp = root.find("DefaultExperiment").attrib
+    assert float(exp["tolerance"]) == 1e-7 and float(exp["stopTime"]) == 2.0
+    assert float(exp["stepSize"]) == 0.01
+    var = {v.get("name"): v for v in root.iter("ScalarVariable")}
+    assert float(var["_max_step"].find("Real").get("start")) == 0.1
