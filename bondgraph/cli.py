@@ -287,8 +287,34 @@ def _initial_overrides(items: Sequence[tuple[str, str]], system) -> dict:
                                EXIT_USAGE)
         if target in out:
             raise CliError(f"--initial {name}: state '{target}' is set twice", EXIT_USAGE)
-        out[target] = parse_quantity(value, f"--initial {name}", _state_unit(system, target))
+        unit = _state_unit(system, target)
+        if unit is None:
+            _check_storage_value(system, target, name, value)
+        out[target] = parse_quantity(value, f"--initial {name}", unit)
     return out
+
+
+def _check_storage_value(system, target: str, name: str, value: str) -> None:
+    """``--initial c=1V`` on a C whose domain (so the unit of q) is unknown: a value
+    with a unit must still be a C's or an I's state in some domain, not an effort."""
+    from .equations import STATE_UNITS
+    from .lang.values import UserValueError, parse_user_number
+
+    kind = next((s.kind for s in system.states if s.name == target), "")
+    if kind not in ("C.q", "I.p"):
+        return
+    units = sorted({u for (k, _d), u in STATE_UNITS.items() if k == kind[0]})
+    for unit in ["1"] + units:
+        try:
+            parse_user_number(value, where=f"--initial {name}", unit=unit)
+            return
+        except UserValueError:
+            continue
+    what = "a charge, displacement or angle" if kind == "C.q" else "a momentum or flux linkage"
+    raise CliError(f"--initial {name}: '{target}' is the {kind} of {kind[0]} '{target.rsplit('.', 1)[0]}', "
+                   f"{what} ({', '.join(units)}), so '{value}' cannot be its value"
+                   + ("; for a voltage or force e across a C, give q = C*e" if kind == "C.q" else ""),
+                   EXIT_USAGE)
 
 
 def _state_unit(system, name: str) -> str | None:
@@ -425,7 +451,29 @@ def _load(path: str, progress: Progress, params: dict | None = None, initial: di
             kwargs["initial"] = initial
         if top:
             kwargs["top"] = top
-        return load_model(str(p), **kwargs)
+        from .errors import ElaborationError
+
+        try:
+            return load_model(str(p), **kwargs)
+        except ElaborationError as err:
+            _unknown_override_names(err)
+            raise
+
+
+def _unknown_override_names(err) -> None:
+    """``--param kk=2``: the language reports an unknown override name without a
+    place in the file; on the command line it is a usage error naming the option."""
+    import re
+
+    options = {"parameter": "--param", "state": "--initial", "component or model": "--top"}
+    lines = []
+    for d in err.diagnostics:
+        m = re.match(r"(?:unknown|no) (parameter|state|component or model)(?: named)? '([^']*)'", d.message)
+        if d.span is not None or m is None:
+            return
+        lines.append(f"{options[m.group(1)]} {m.group(2)}: {d.message}")
+    if lines:
+        raise CliError("\nbondgraph: error: ".join(lines), EXIT_USAGE)
 
 
 def _compile(model, progress: Progress):
@@ -634,6 +682,9 @@ def cmd_check(args, progress: Progress) -> int:
 
 
 def cmd_equations(args, progress: Progress) -> int:
+    if args.standalone and args.format != "latex":
+        raise CliError(f"--standalone makes a complete LaTeX document: use it with --format latex "
+                       f"(not {args.format})", EXIT_USAGE)
     out_path = _output_path(args.output, args.file, "-o") if args.output is not None else None
     model = _load(args.file, progress, top=args.top)
     inputs = _model_files(model, args.file)
@@ -670,6 +721,10 @@ def _read_inputs_csv(path: str, input_names: Sequence[str]) -> dict:
     except ImportError:
         read_input_table = None
     if read_input_table is not None:
+        if not Path(path).exists():  # said like a missing model file, with the option
+            raise CliError(f"--inputs {path}: no such file")
+        if Path(path).is_dir():
+            raise CliError(f"--inputs {path}: is a directory, expected a .csv file")
         return read_input_table(path, input_names)
     import numpy as np
 

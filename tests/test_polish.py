@@ -311,7 +311,7 @@ def test_output_of_an_integrator_declared_in_rad_is_in_rad_not_1():
     # mdh_chain.bg: `output q[i] = joint[i].q`, revolute_joint.bg: `integrate q [rad] = ...`
     assert model.outputs["finger.chain.q[1]"].unit == "rad"  # was "1"
     assert model.outputs["finger.chain.w[1]"].unit == "rad/s"  # was None
-    assert model.outputs["finger.chain.link[1].v_com[0]"].unit == "m/s"
+    assert model.outputs["finger.chain.link[1].v_com"].unit == "m/s"  # a 3-vector
 
 
 @pytest.mark.parametrize("domain, what, unit", [
@@ -415,3 +415,89 @@ def test_export_fmu_writes_the_default_experiment(tmp_path, capsys):
     assert float(exp["stepSize"]) == 0.01
     var = {v.get("name"): v for v in root.iter("ScalarVariable")}
     assert float(var["_max_step"].find("Real").get("start")) == 0.1
+
+
+# ------------------------------------------------ 8. a new user's session
+RLC = """model RLC {
+    param R1 = 10 Ohm
+    param L1 = 1 mH
+    param C1 = 10 uF
+    input u [V] = 5 V
+    Se src = u
+    1 loop
+    R r = R1
+    I l = L1
+    C c = C1 init 0
+    src -> loop
+    loop -> r
+    loop -> l
+    loop -> c
+    output i = flow(loop)
+    output vc = effort(c)
+}
+"""
+
+
+def test_unknown_parameter_on_the_command_line_is_a_usage_error(tmp_path, capsys):
+    f = write(tmp_path, "rlc.bg", RLC)
+    code, out, err = cli(capsys, "simulate", f, "--stop", "1ms", "--backend", "numpy",
+                         "--param", "R2=1", "--param", "l1=2")
+    # was exit 1 with an unlocated "error: unknown parameter 'R2'", not naming the option
+    assert code == 2
+    assert "bondgraph: error: --param R2: unknown parameter 'R2' (did you mean 'R1'?)" in err
+    assert "bondgraph: error: --param l1: unknown parameter 'l1' (did you mean 'L1'?)" in err
+
+
+def test_unknown_top_is_a_usage_error(tmp_path, capsys):
+    f = write(tmp_path, "rlc.bg", RLC)
+    code, out, err = cli(capsys, "check", f, "--top", "Nope")
+    assert code == 2
+    assert "bondgraph: error: --top Nope: no component or model named 'Nope' (available: RLC)" in err
+
+
+def test_standalone_without_latex_is_a_usage_error(tmp_path, capsys):
+    # was silently ignored
+    f = write(tmp_path, "rlc.bg", RLC)
+    code, out, err = cli(capsys, "equations", f, "--standalone")
+    assert code == 2 and "--standalone" in err and "--format latex" in err
+    assert out == ""
+
+
+def test_missing_inputs_table_is_said_like_a_missing_model(tmp_path, capsys):
+    f = write(tmp_path, "rlc.bg", RLC)
+    code, out, err = cli(capsys, "simulate", f, "--stop", "1ms", "--backend", "numpy",
+                         "--inputs", tmp_path / "nope.csv")
+    assert code == 1
+    assert f"bondgraph: error: --inputs {tmp_path / 'nope.csv'}: no such file" in err
+
+
+@pytest.mark.parametrize("value, ok", [("1V", False), ("2 N", False), ("1e-5", True), ("3 uC", True)])
+def test_initial_charge_given_as_a_voltage_is_refused(tmp_path, capsys, value, ok):
+    # the loop has no domain, so c.q has no unit: '1V' was taken as a charge of 1 C
+    f = write(tmp_path, "rlc.bg", RLC)
+    code, out, err = cli(capsys, "-q", "simulate", f, "--stop", "1ms", "--backend", "numpy",
+                         "--initial", f"c={value}")
+    if ok:
+        assert code == 0, err
+    else:
+        assert code == 2
+        assert f"--initial c: 'c.q' is the C.q of C 'c', a charge, displacement or angle" in err
+        assert "give q = C*e" in err
+
+
+def test_initial_charge_value_reaches_the_state(tmp_path, capsys):
+    # q(0) = 3 uC, no source (u = 0), no current at t = 0: vc(0) = q/C = 0.3 V exactly
+    f = write(tmp_path, "rlc.bg", RLC)
+    out_csv = tmp_path / "o.csv"
+    code, out, err = cli(capsys, "-q", "simulate", f, "--stop", "1ms", "--backend", "numpy",
+                         "--initial", "c=3 uC", "--input", "u=0", "-o", out_csv)
+    assert code == 0, err
+    header, first = out_csv.read_text().splitlines()[:2]
+    row = dict(zip(header.split(","), map(float, first.split(","))))
+    assert math.isclose(row["vc"], 3e-6 / 10e-6, rel_tol=1e-12)
+
+
+def test_undefined_name_suggests_a_name_one_character_away():
+    text = RLC.replace("R r = R1", "R r = R2")
+    with pytest.raises(ElaborationError, match=r"undefined name 'R2' \(did you mean 'R1'\?\)"):
+        load_model_text(text, "m.bg")

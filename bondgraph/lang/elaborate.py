@@ -2199,6 +2199,10 @@ def _a(kind: str) -> str:
 def _did_you_mean(name: str, candidates) -> str:
     cands = [c for c in candidates if isinstance(c, str)]
     m = difflib.get_close_matches(name, cands, n=1, cutoff=0.6)
+    if not m and len(name) >= 2:
+        # short names: another letter case (r1 / R1), or one character changed (R2 / R1)
+        m = [c for c in cands if c.lower() == name.lower()] or [
+            c for c in cands if len(c) == len(name) and sum(a != b for a, b in zip(c, name)) == 1]
     return f" (did you mean '{m[0]}'?)" if m else ""
 
 
