@@ -1161,7 +1161,26 @@ def _dispatch(argv: Sequence[str] | None, holder: list) -> int:
         return EXIT_USAGE
     progress = Progress(quiet=bool(getattr(args, "quiet", False)))
     holder.append(progress)
+    holder.append(args)
     return args.func(args, progress)
+
+
+def _library_hint(args) -> str | None:
+    """After an error: a note when FILE has no ``model`` block, so that its last
+    component (usually one with open ports) was taken as the model."""
+    path = getattr(args, "file", None)
+    if not path or getattr(args, "top", None) or getattr(args, "command", "") in ("check", "crosscheck"):
+        return None
+    try:
+        components = _library_components(path)
+    except Exception:  # noqa: BLE001 - only a hint
+        return None
+    if not components:
+        return None
+    names = ", ".join(c.name for c in components)
+    return (f"{path}: note: the file has no 'model' block, so its last component '{components[-1].name}' "
+            f"was used as the model; a component is usually made to be bonded into a model "
+            f"(components: {names}; `bondgraph check {path}` checks them all)")
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -1190,6 +1209,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             return EXIT_USAGE if err.stage == "value" or "refusing" in err.message else EXIT_ERROR
         finish()
         print(str(err), file=sys.stderr)
+        hint = _library_hint(holder[1]) if len(holder) > 1 else None
+        if hint:
+            print(hint, file=sys.stderr)
         if debug:
             raise
         return EXIT_ERROR

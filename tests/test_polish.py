@@ -501,3 +501,18 @@ def test_undefined_name_suggests_a_name_one_character_away():
     text = RLC.replace("R r = R1", "R r = R2")
     with pytest.raises(ElaborationError, match=r"undefined name 'R2' \(did you mean 'R1'\?\)"):
         load_model_text(text, "m.bg")
+
+
+def test_simulating_a_library_file_says_its_last_component_was_used(capsys):
+    lib = LIBRARY / "mount.bg"
+    code, out, err = cli(capsys, "-q", "simulate", lib, "--stop", "1", "--backend", "numpy")
+    assert code == 1
+    assert "structurally singular" in err
+    assert (f"{lib}: note: the file has no 'model' block, so its last component 'Mount' was used "
+            f"as the model") in err
+
+
+def test_no_library_note_for_a_model_file(tmp_path, capsys):
+    f = write(tmp_path, "bad.bg", "model M {\n    1 j\n}\n")
+    code, out, err = cli(capsys, "-q", "simulate", f, "--stop", "1", "--backend", "numpy")
+    assert code == 1 and "note: the file has no 'model' block" not in err
