@@ -516,3 +516,28 @@ def test_no_library_note_for_a_model_file(tmp_path, capsys):
     f = write(tmp_path, "bad.bg", "model M {\n    1 j\n}\n")
     code, out, err = cli(capsys, "-q", "simulate", f, "--stop", "1", "--backend", "numpy")
     assert code == 1 and "note: the file has no 'model' block" not in err
+
+
+def test_declared_output_unit_must_match_the_domain_of_the_sensor():
+    # `output w [rpm] = flow(je)` on the electrical junction: was accepted (a current in rpm)
+    text = """model M {
+    Se src = 12
+    1 je : electrical
+    R r = 1
+    src -> je
+    je -> r
+    output w [rpm] = flow(je)
+    output i [mA] = flow(je)
+}
+"""
+    with pytest.raises(ElaborationError) as info:
+        load_model_text(text, "m.bg")
+    (d,) = info.value.diagnostics  # [mA] is fine
+    assert (d.span.line, d.span.column) == (7, 5)
+    assert "unit mismatch: output 'w' is declared [rpm] but its value is in A" in d.message
+
+
+def test_undefined_one_letter_name_suggests_the_other_case():
+    text = RLC.replace("Se src = u", "Se src = U")
+    with pytest.raises(ElaborationError, match=r"undefined name 'U' \(did you mean 'u'\?\)"):
+        load_model_text(text, "m.bg")

@@ -426,6 +426,7 @@ class Elaborator:
         self.current_span: SourceSpan | None = None
         self.current_stmt: ast.Stmt | None = None
         self.undeclared_units: set[str] = set()  # outputs written without a unit
+        self.declared_units: dict[str, tuple] = {}  # path -> (value, UnitDecl, span)
         self.iterations = 0
 
     # ---------------------------------------------------------------- errors
@@ -1478,6 +1479,8 @@ class Elaborator:
         self.outputs[path] = (shown, unit, st.doc, st.span)
         if st.unit is None:
             self.undeclared_units.add(path)  # the unit (if any) comes from the value: see build()
+        else:
+            self.declared_units[path] = (v, st.unit, st.span)  # checked against the domain in build()
         scope.outputs[name] = (v, d)  # read as ``inst.name`` in an expression: SI, like every value
 
     def st_For(self, st: ast.For, scope: Scope, args) -> None:
@@ -2093,6 +2096,17 @@ class Elaborator:
                 el.value = fix(el.value)
             el.initial = fix(el.initial)
         inferred = self._inferred_units(model)
+        for path, (raw, decl, sp_) in self.declared_units.items():
+            known = inferred(raw)  # `output w [rpm] = flow(je)` on an electrical junction: A, not 1/s
+            if known is None:
+                continue
+            try:
+                same = parse_unit(known).dim == Dimension(decl.dim)
+            except UnitError:
+                continue
+            if not same:
+                self.error(f"unit mismatch: output '{path}' is declared [{decl.text}] but its value is "
+                           f"in {known} (from the domain of what it reads)", sp_)
         for path, (expr, unit, doc, sp_) in self.outputs.items():
             if path in self.undeclared_units:
                 unit = inferred(expr) or unit  # 'rad/s' of a rotational flow; 'rad', not '1', of [rad]
@@ -2199,10 +2213,10 @@ def _a(kind: str) -> str:
 def _did_you_mean(name: str, candidates) -> str:
     cands = [c for c in candidates if isinstance(c, str)]
     m = difflib.get_close_matches(name, cands, n=1, cutoff=0.6)
-    if not m and len(name) >= 2:
-        # short names: another letter case (r1 / R1), or one character changed (R2 / R1)
+    if not m:
+        # short names: another letter case (u / U, r1 / R1), or one character changed (R2 / R1)
         m = [c for c in cands if c.lower() == name.lower()] or [
-            c for c in cands if len(c) == len(name) and sum(a != b for a, b in zip(c, name)) == 1]
+            c for c in cands if len(c) == len(name) >= 2 and sum(a != b for a, b in zip(c, name)) == 1]
     return f" (did you mean '{m[0]}'?)" if m else ""
 
 
