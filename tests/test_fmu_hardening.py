@@ -597,7 +597,7 @@ def test_a_declared_unit_with_a_factor_is_shown_as_declared():
         j -> r
         output v [mm/s] = flow(j)
         output a [deg] = 0.5*flow(j)
-        output w [N*m/A] = flow(j)
+        output w [N*m/A] = 2*flow(j)
     }"""
     system = compile_model(load_model_text(text, "o.bg"))
     units = {v.name: v.unit for v in fmu_description(system).outputs}
