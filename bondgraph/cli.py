@@ -1015,7 +1015,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("check", "parse a model, assign causality and derive its equations; report problems",
             "Parse and elaborate FILE, assign causality and derive the equations. Prints every "
             "diagnostic (file:line:col: error: ...) or a summary: states, derivative-causality "
-            "elements, generalised velocities and algebraic loops. Exit 0 when the model is clean.")
+            "elements, generalised velocities and algebraic loops. A file without a model block (a "
+            "library) is checked component by component. Exit 0 when the model is clean.")
     p.set_defaults(func=cmd_check)
 
     p = add("equations", "print the causal equations (text, LaTeX or JSON)",
