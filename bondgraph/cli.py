@@ -824,6 +824,11 @@ def cmd_simulate(args, progress: Progress) -> int:
 
     record = list(args.record or [])
     known = {str(v) for v in system.variables()}
+    columns = set(system.state_names) | set(system.output_names)
+    for r in [r for r in record if r not in known and r in columns]:
+        progress.note(f"note: --record {r}: '{r}' is a state or an output, a column of the results "
+                      f"already (--record adds bond efforts and flows)")
+        record.remove(r)
     for r in record:
         if r not in known:
             close = difflib.get_close_matches(r, sorted(known), n=3)

@@ -541,3 +541,14 @@ def test_undefined_one_letter_name_suggests_the_other_case():
     text = RLC.replace("Se src = u", "Se src = U")
     with pytest.raises(ElaborationError, match=r"undefined name 'U' \(did you mean 'u'\?\)"):
         load_model_text(text, "m.bg")
+
+
+def test_record_of_an_output_is_a_note_not_an_error(tmp_path, capsys):
+    # was "--record vc: no such variable", exit 2, though vc is a column of the results
+    f = write(tmp_path, "rlc.bg", RLC)
+    out_csv = tmp_path / "o.csv"
+    code, out, err = cli(capsys, "simulate", f, "--stop", "1ms", "--backend", "numpy",
+                         "--record", "vc", "--record", "r.e", "-o", out_csv)
+    assert code == 0, err
+    assert "note: --record vc: 'vc' is a state or an output" in err
+    assert out_csv.read_text().splitlines()[0].split(",") == ["time", "l.p", "c.q", "i", "vc", "r.e"]
