@@ -32,6 +32,7 @@ from typing import Any, Iterable
 
 import networkx as nx
 import sympy as sp
+from mpmath import libmp as mlib
 
 from .causality import CausalGraph, assign_causality
 from .errors import BondGraphError, EquationError
@@ -75,6 +76,31 @@ def _partial(expr: sp.Expr, a: sp.Symbol) -> sp.Expr:
             return sp.S.Zero
         return sp.Mul(*args[:hit], _partial(args[hit], a), *args[hit + 1:])
     return sp.diff(expr, a)
+
+
+# mpmath values of the Floats that Mul.flatten treats specially (0, +-inf, nan)
+_SPECIAL_MPF = (mlib.fzero, mlib.finf, mlib.fninf, mlib.fnan)
+
+
+def _mul(a: sp.Expr, b: sp.Expr) -> sp.Expr:
+    """``a * b``, built directly when one factor is a Float and the other a Symbol.
+
+    For a finite non-zero Float ``c`` and a commutative Symbol ``x``, sympy's
+    ``c * x`` is ``Mul(c, x)`` with exactly these two arguments; but
+    ``Mul.flatten`` gets there through a fresh copy of ``c`` whose first
+    assumption query (``is_zero``) costs a full fact deduction (about 0.2 ms,
+    a quarter of the derivation time of a 64-link chain).  Every other case is
+    ``a * b``.
+    """
+    if a.is_Float:
+        if b.is_Symbol and b.is_commutative and a._mpf_ not in _SPECIAL_MPF:
+            return sp.Mul._from_args((a, b), True)
+    elif b.is_Float:
+        if a.is_Symbol and a.is_commutative and b._mpf_ not in _SPECIAL_MPF:
+            return sp.Mul._from_args((b, a), True)
+    elif a is sp.S.One:
+        return b if isinstance(b, sp.Expr) else a * b
+    return a * b
 
 
 def _contains(expr: sp.Expr, a: sp.Symbol) -> bool:
@@ -920,7 +946,7 @@ class _Builder:
                 else:
                     raise EquationError(f"'{a}' in the equation of '{v}' is not defined", span=eq.span,
                                         path=eq.origin)
-                terms.append(d * da)
+                terms.append(_mul(d, da))
             total = sp.Add(*terms) if terms else sp.Integer(0)
             if eq.kind == "assign":
                 self.add(dot(v), total, "assign", eq.origin)
@@ -1065,7 +1091,7 @@ def _matvec(M: sp.Matrix, v: list, transpose: bool = False) -> list:
         raise EquationError(f"internal error: a {len(rows)}x{len(rows[0])} matrix times a vector of {len(v)}")
     out = []
     for row in rows:
-        out.append(sp.Add(*[m * x for m, x in zip(row, v) if m != 0 and x != 0]))
+        out.append(sp.Add(*[_mul(m, x) for m, x in zip(row, v) if m != 0 and x != 0]))
     return out
 
 
@@ -1105,7 +1131,12 @@ def sort_equations(eqs: list[Equation], known: set) -> list:
 
 def _by_name(syms) -> list:
     """``syms`` (a set) as a list in a fixed order: a set's order changes with PYTHONHASHSEED."""
-    return sorted(syms, key=str)
+    return sorted(syms, key=_name_key)
+
+
+def _name_key(s) -> str:
+    """``str(s)`` (the sort key of :func:`_by_name`), without the printer for a plain Symbol."""
+    return s.name if type(s) is sp.Symbol else str(s)
 
 
 def _subgraph(g: nx.DiGraph, nodes: list) -> nx.DiGraph:
