@@ -33,6 +33,7 @@ from typing import Any, Iterable
 import networkx as nx
 import sympy as sp
 from mpmath import libmp as mlib
+from sympy.core.basic import _args_sortkey
 
 from .causality import CausalGraph, assign_causality
 from .errors import BondGraphError, EquationError
@@ -101,6 +102,46 @@ def _mul(a: sp.Expr, b: sp.Expr) -> sp.Expr:
     elif a is sp.S.One:
         return b if isinstance(b, sp.Expr) else a * b
     return a * b
+
+
+def _plain_number(c) -> bool:
+    """A finite non-zero sympy Float or Rational other than 1 (a term's explicit coefficient)."""
+    if c.is_Float:
+        return c._mpf_ not in _SPECIAL_MPF
+    return c.is_Rational and c.p != 0 and c is not sp.S.One
+
+
+def _add(terms: list) -> sp.Expr:
+    """``sp.Add(*terms)``, built directly when the terms are monomials in distinct symbols.
+
+    A term may be a commutative Symbol, or a Mul of commutative Symbols with
+    or without a leading finite non-zero number (``2.5*x``, ``-x``, ``x*y``).
+    When no two terms share their symbols, ``Add.flatten`` combines nothing
+    and returns the terms sorted canonically; but on its way it rebuilds every
+    ``c*x`` through ``Mul`` (a fresh Float and its costly assumption
+    deduction, see :func:`_mul`).  Anything else goes to ``sp.Add``.
+    """
+    n = len(terms)
+    if n < 2:
+        return sp.Add(*terms)
+    seen = set()
+    for t in terms:
+        if t.is_Symbol:
+            if not t.is_commutative:
+                return sp.Add(*terms)
+            key = (t,)
+        elif t.is_Mul:
+            args = t.args
+            key = args[1:] if args[0].is_Number else args
+            if (args[0].is_Number and not _plain_number(args[0])) or not key or \
+                    not all(a.is_Symbol and a.is_commutative for a in key):
+                return sp.Add(*terms)
+        else:
+            return sp.Add(*terms)
+        seen.add(key)
+    if len(seen) != n:
+        return sp.Add(*terms)
+    return sp.Add._from_args(sorted(terms, key=_args_sortkey), True)
 
 
 def _contains(expr: sp.Expr, a: sp.Symbol) -> bool:
@@ -862,7 +903,7 @@ class _Builder:
                 sign = neg if b.points_into(el) else -neg
                 for acc, x in zip(terms, getattr(b, summed)):
                     acc.append(sign * x)
-        self.add_vec(list(getattr(strong, summed)), [sp.Add(*acc) for acc in terms], el.name)
+        self.add_vec(list(getattr(strong, summed)), [_add(acc) for acc in terms], el.name)
 
     def virtual(self) -> None:
         order = {el: k for k, el in enumerate(self.model.elements.values())}
@@ -947,7 +988,7 @@ class _Builder:
                     raise EquationError(f"'{a}' in the equation of '{v}' is not defined", span=eq.span,
                                         path=eq.origin)
                 terms.append(_mul(d, da))
-            total = sp.Add(*terms) if terms else sp.Integer(0)
+            total = _add(terms) if terms else sp.Integer(0)
             if eq.kind == "assign":
                 self.add(dot(v), total, "assign", eq.origin)
             else:
@@ -1091,7 +1132,7 @@ def _matvec(M: sp.Matrix, v: list, transpose: bool = False) -> list:
         raise EquationError(f"internal error: a {len(rows)}x{len(rows[0])} matrix times a vector of {len(v)}")
     out = []
     for row in rows:
-        out.append(sp.Add(*[_mul(m, x) for m, x in zip(row, v) if m != 0 and x != 0]))
+        out.append(_add([_mul(m, x) for m, x in zip(row, v) if m != 0 and x != 0]))
     return out
 
 
