@@ -83,25 +83,58 @@ def _partial(expr: sp.Expr, a: sp.Symbol) -> sp.Expr:
 _SPECIAL_MPF = (mlib.fzero, mlib.finf, mlib.fninf, mlib.fnan)
 
 
-def _mul(a: sp.Expr, b: sp.Expr) -> sp.Expr:
-    """``a * b``, built directly when one factor is a Float and the other a Symbol.
+def _monomial(e) -> tuple | None:
+    """``(coefficient or None, symbols)`` of a number, a commutative Symbol, or a Mul of
+    commutative Symbols with or without a leading number; None for anything else."""
+    if e.is_Symbol:
+        return (None, (e,)) if e.is_commutative else None
+    if e.is_Mul:
+        args = e.args
+        if args[0].is_Number:
+            c, syms = args[0], args[1:]
+        else:
+            c, syms = None, args
+        for x in syms:
+            if not (x.is_Symbol and x.is_commutative):
+                return None
+        return c, syms
+    if e.is_Number:
+        return e, ()
+    return None
 
-    For a finite non-zero Float ``c`` and a commutative Symbol ``x``, sympy's
-    ``c * x`` is ``Mul(c, x)`` with exactly these two arguments; but
-    ``Mul.flatten`` gets there through a fresh copy of ``c`` whose first
-    assumption query (``is_zero``) costs a full fact deduction (about 0.2 ms,
-    a quarter of the derivation time of a 64-link chain).  Every other case is
-    ``a * b``.
+
+def _mul(a: sp.Expr, b: sp.Expr) -> sp.Expr:
+    """``a * b``, built directly for a product of monomials with a Float coefficient.
+
+    For ``a`` and ``b`` each a number, a Symbol or a product of Symbols with
+    a leading number (``2.5*x``, ``-x*y``), at least one of them with a Float
+    coefficient, in distinct symbols, sympy's ``a * b`` is the Mul of the
+    product of the coefficients (computed with the same sympy arithmetic)
+    and the symbols in canonical order.  ``Mul.flatten`` gets there through
+    a fresh copy of the Float whose first assumption query (``is_zero``)
+    costs a full fact deduction (about 0.2 ms, a quarter of the derivation
+    time of a 64-link chain).  Every other case is ``a * b``.
     """
-    if a.is_Float:
-        if b.is_Symbol and b.is_commutative and a._mpf_ not in _SPECIAL_MPF:
-            return sp.Mul._from_args((a, b), True)
-    elif b.is_Float:
-        if a.is_Symbol and a.is_commutative and b._mpf_ not in _SPECIAL_MPF:
-            return sp.Mul._from_args((b, a), True)
-    elif a is sp.S.One:
-        return b if isinstance(b, sp.Expr) else a * b
-    return a * b
+    ma = _monomial(a)
+    if ma is None:
+        return a * b
+    mb = _monomial(b)
+    if mb is None:
+        return a * b
+    (ca, sa), (cb, sb) = ma, mb
+    if not (sa or sb) or not ((ca is not None and ca.is_Float) or (cb is not None and cb.is_Float)):
+        return a * b  # numbers only, or no Float (sympy does not copy a Float then)
+    c = cb if ca is None else ca if cb is None else ca * cb
+    if not c.is_Float or c._mpf_ in _SPECIAL_MPF:
+        return a * b
+    if sa and sb:
+        syms = sa + sb
+        if len(set(syms)) != len(syms):
+            return a * b
+        syms = tuple(sorted(syms, key=_args_sortkey))
+    else:
+        syms = sa or sb
+    return sp.Mul._from_args((c,) + syms, True)
 
 
 def _plain_number(c) -> bool:
