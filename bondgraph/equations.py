@@ -484,7 +484,7 @@ class EquationSystem:
         for s in self.states:
             v = s.initial
             if isinstance(v, sp.Basic):
-                v = float(v.subs(subs))
+                v = float(_at(v, subs))
             x0.append(float(v))
         x0 = np.array(x0, dtype=float)
         carried = {}
@@ -530,7 +530,7 @@ class EquationSystem:
             elif el.initial is not None:
                 init = el.initial
                 m = sp.Matrix(init) if isinstance(init, (list, tuple, sp.MatrixBase)) else sp.Matrix([init] * el.dim)
-                targets.append((name, el, k, float(sp.sympify(m[k]).subs(subs))))
+                targets.append((name, el, k, float(_at(sp.sympify(m[k]), subs))))
         if not targets:
             return x0
         free = []
@@ -554,7 +554,7 @@ class EquationSystem:
             out = []
             for _name, el, k, _v in targets:
                 b = el.bonds[0]
-                M = sp.Matrix(el.value).subs(subs)
+                M = _at(sp.Matrix(el.value), subs)
                 if el.kind == "I":
                     sig = 1 if b.points_into(el) else -1
                     f = np.array([vals[str(s)] for s in b.flow], dtype=float)
@@ -1114,6 +1114,19 @@ class _Builder:
         known |= set(self.derived.values())
         known |= {s.symbol for s in self.states}
         return known
+
+
+def _at(expr, subs: dict):
+    """``expr.subs(subs)`` with ``subs`` cut down to the symbols ``expr`` contains.
+
+    The same result: ``subs`` applies the pairs one at a time in an order of
+    their own (a total order on the keys, which the other keys do not
+    change), and a pair whose symbol is absent changes nothing.  But it
+    sympifies, sorts and tries every pair: a model has thousands of
+    parameters (the 56-DOF robot's ``initial_state`` took 1.5 s in
+    ``generate_c`` for 67 initial values).
+    """
+    return expr.subs({a: subs[a] for a in expr.free_symbols if a in subs})
 
 
 def _span_of(model: Model, cg: CausalGraph | None, origin: str):
