@@ -25,7 +25,9 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import sympy as sp
+from mpmath import libmp as mlib
 
+from .equations import _add, _monomial, _mul
 from .errors import Diagnostic, ElaborationError
 from .model import Element, Model, paused_gc
 
@@ -36,7 +38,53 @@ __all__ = ["cross", "rot_x", "rot_y", "rot_z", "mdh_rotation", "mdh_origin", "Li
 def cross(r: Sequence) -> sp.Matrix:
     """The cross-product matrix: ``cross(r) * w == r x w``."""
     x, y, z = (sp.sympify(c) for c in r)
-    return sp.Matrix([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+    return sp.Matrix([[0, _neg(z), y], [z, 0, _neg(x)], [_neg(y), x, 0]])
+
+
+# The link's values are written with bondgraph.equations._mul/_add where they are
+# products and sums of monomials (Float coefficients times symbols): the same
+# expressions as sympy's, without Mul.flatten's costly copy of every Float.
+def _neg(e):
+    """``-e``: for a sum of monomials, sympy distributes the sign over the terms."""
+    if e.is_Add:
+        terms = e.args
+        if all(_monomial(t) is not None for t in terms):
+            return _add([_mul(sp.S.NegativeOne, t) for t in terms])
+    elif e.is_Mul and _monomial(e) is not None:
+        return _mul(sp.S.NegativeOne, e)
+    return -e
+
+
+_NOT_FINITE = (mlib.finf, mlib.fninf, mlib.fnan)
+
+
+def _plain(e) -> bool:
+    """A monomial (see bondgraph.equations._monomial) whose number, if any, is finite."""
+    m = _monomial(e)
+    if m is None:
+        return False
+    c = m[0]
+    return c is None or c.is_Rational or (c.is_Float and c._mpf_ not in _NOT_FINITE)
+
+
+def _scale(c, M: sp.Matrix) -> sp.Matrix:
+    """``c * M`` for a number ``c`` and a matrix of monomials (else ``c * M``)."""
+    c = sp.sympify(c)
+    rows = M.tolist()
+    if not (_plain(c) and c.is_Number) or not all(_plain(e) for row in rows for e in row):
+        return c * M
+    return sp.Matrix([[_mul(c, e) if e != 0 else e for e in row] for row in rows])
+
+
+def _matmul(A: sp.Matrix, B: sp.Matrix) -> sp.Matrix:
+    """``A * B``: each entry the sum of the non-zero products ``A_ik B_kj`` (k ascending),
+    as sympy's sparse product builds it, for matrices of monomials (else ``A * B``)."""
+    a, b = A.tolist(), B.tolist()
+    if A.cols != B.rows or not all(_plain(e) for row in a + b for e in row):
+        return A * B
+    n = A.cols
+    return sp.Matrix([[_add([_mul(a[i][k], b[k][j]) for k in range(n) if a[i][k] != 0 and b[k][j] != 0])
+                       for j in range(B.cols)] for i in range(A.rows)])
 
 
 def rot_x(a) -> sp.Matrix:
@@ -80,15 +128,17 @@ def add_ejs_t(m: Model, name: str, omega_junction: Element, inertia_state: sp.Ma
     Written as a modulated skew 'resistance' ``e = -[p]x w`` with ``p = J w``
     (the momentum), which is a one-port gyrator: its power ``w . e`` is zero.
     """
-    p = sp.Matrix(inertia_state)
-    el = m.R(name, -cross(p), dim=3, causality="resistance", ejs=True)
+    x, y, z = sp.Matrix(inertia_state)
+    # -cross(p), written out (sympy's -(-z) is z again: Float negation is exact)
+    el = m.R(name, sp.Matrix([[0, z, _neg(y)], [_neg(z), 0, x], [y, _neg(x), 0]]), dim=3,
+             causality="resistance", ejs=True)
     m.bond(omega_junction, el)
     return el
 
 
 def add_ejs_f(m: Model, name: str, velocity_junction: Element, omega: sp.Matrix, mass) -> Element:
     """EJS-F: the gyroscopic force ``w x (m v)``, ``e = m [w]x v``."""
-    el = m.R(name, mass * cross(omega), dim=3, causality="resistance", ejs=True)
+    el = m.R(name, _scale(mass, cross(omega)), dim=3, causality="resistance", ejs=True)
     m.bond(velocity_junction, el)
     return el
 
@@ -152,7 +202,7 @@ def add_link(m: Model, name: str, prev: LinkPorts, *, alpha, a, d, theta_offset=
     Iw = m.I(f"{name}.J", J, dim=3, domain="rot3")
     m.bond(w, Iw)
     omega = m.flow(w)
-    add_ejs_t(m, f"{name}.ejsT", w, J * omega)
+    add_ejs_t(m, f"{name}.ejsT", w, _matmul(J, omega))
     # --- translational: v_i (in frame i) = R v_i^{i-1}
     rv = m.TF(f"{name}.Rv", Ri_prev, orthogonal=True, domain="trans3")
     m.bond(prev.velocity, rv)
@@ -170,7 +220,7 @@ def add_link(m: Model, name: str, prev: LinkPorts, *, alpha, a, d, theta_offset=
     if gravity is not None:
         R0i = m.define(f"{name}.R0", prev.rotation_world * Rprev_i) if prev.rotation_world is not None else None
         g0 = sp.Matrix(gravity)
-        grav = m.Se(f"{name}.g", mass * (R0i.T * g0), dim=3, domain="trans3")
+        grav = m.Se(f"{name}.g", _scale(mass, _matmul(R0i.T, g0)), dim=3, domain="trans3")
         m.bond(grav, vc)
     pn = m.junction0(f"{name}.pn", 3, domain="trans3")   # v_next = v_c + w x r_{c,next}
     m.bond(vc, pn)
