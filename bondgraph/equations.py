@@ -177,6 +177,85 @@ def _add(terms: list) -> sp.Expr:
     return sp.Add._from_args(sorted(terms, key=_args_sortkey), True)
 
 
+# Matrix helpers for the model builders (bondgraph.mechanics, the .bg front end): the
+# same expressions as sympy's Matrix arithmetic, with _mul/_add for monomial entries.
+def _neg(e):
+    """``-e``: for a sum of monomials, sympy distributes the sign over the terms."""
+    if e.is_Add:
+        terms = e.args
+        if all(_monomial(t) is not None for t in terms):
+            return _add([_mul(sp.S.NegativeOne, t) for t in terms])
+    elif e.is_Mul and _monomial(e) is not None:
+        return _mul(sp.S.NegativeOne, e)
+    return -e
+
+
+_NOT_FINITE = (mlib.finf, mlib.fninf, mlib.fnan)
+
+
+def _plain(e) -> bool:
+    """A monomial (see bondgraph.equations._monomial) whose number, if any, is finite."""
+    m = _monomial(e)
+    if m is None:
+        return False
+    c = m[0]
+    return c is None or c.is_Rational or (c.is_Float and c._mpf_ not in _NOT_FINITE)
+
+
+def _scale(c, M: sp.Matrix) -> sp.Matrix:
+    """``c * M`` for a number ``c`` and a matrix of monomials (else ``c * M``)."""
+    c = sp.sympify(c)
+    if type(M) is not sp.MutableDenseMatrix or not (c.is_Number and _plain(c)):
+        return c * M
+    rows = M.tolist()
+    if not all(_plain(e) for row in rows for e in row):
+        return c * M
+    return sp.Matrix([[_nonzero(_mul(c, e)) if e != 0 else sp.S.Zero for e in row] for row in rows])
+
+
+def _matmul(A: sp.Matrix, B: sp.Matrix) -> sp.Matrix:
+    """``A * B``: each entry the sum of the non-zero products ``A_ik B_kj`` (k ascending),
+    as sympy's sparse product builds it, for matrices of monomials (else ``A * B``)."""
+    if type(A) is not sp.MutableDenseMatrix or type(B) is not sp.MutableDenseMatrix or A.cols != B.rows:
+        return A * B
+    a, b = A.tolist(), B.tolist()
+    if not all(_plain(e) for row in a + b for e in row):
+        return A * B
+    n = A.cols
+    return sp.Matrix([[_nonzero(_add([_mul(a[i][k], b[k][j]) for k in range(n) if a[i][k] != 0 and b[k][j] != 0]))
+                       for j in range(B.cols)] for i in range(A.rows)])
+
+
+def _product(a, b):
+    """``a * b`` for numbers, expressions and matrices (the ``*`` of the .bg front end), through
+    the fast paths above where they apply: the same value as ``a * b``."""
+    ma, mb = isinstance(a, sp.MatrixBase), isinstance(b, sp.MatrixBase)
+    if ma and mb:
+        return _matmul(a, b)
+    if ma or mb:
+        M, c = (a, b) if ma else (b, a)
+        if isinstance(c, sp.Basic) and c.is_Number:
+            return _scale(c, M)
+        return a * b
+    if isinstance(a, sp.Expr) and isinstance(b, sp.Expr):
+        return _mul(a, b)
+    return a * b
+
+
+def _negated(v):
+    """``-v`` for an expression or a matrix, through the fast paths above (the same value)."""
+    if isinstance(v, sp.MatrixBase):
+        return _scale(sp.S.NegativeOne, v)
+    if isinstance(v, sp.Expr):
+        return _neg(v)
+    return -v
+
+
+def _nonzero(e):
+    """A product's entry as sympy's sparse matrices store it: a zero (also 0.0) is ``S.Zero``."""
+    return sp.S.Zero if e.is_Number and e == 0 else e
+
+
 def _contains(expr: sp.Expr, a: sp.Symbol) -> bool:
     if expr.is_Symbol:
         return expr == a

@@ -25,9 +25,8 @@ from dataclasses import dataclass
 from typing import Any, Sequence
 
 import sympy as sp
-from mpmath import libmp as mlib
 
-from .equations import _add, _monomial, _mul
+from .equations import _add, _matmul, _mul, _neg, _scale  # noqa: F401  (sympy-exact fast paths)
 from .errors import Diagnostic, ElaborationError
 from .model import Element, Model, paused_gc
 
@@ -39,52 +38,6 @@ def cross(r: Sequence) -> sp.Matrix:
     """The cross-product matrix: ``cross(r) * w == r x w``."""
     x, y, z = (sp.sympify(c) for c in r)
     return sp.Matrix([[0, _neg(z), y], [z, 0, _neg(x)], [_neg(y), x, 0]])
-
-
-# The link's values are written with bondgraph.equations._mul/_add where they are
-# products and sums of monomials (Float coefficients times symbols): the same
-# expressions as sympy's, without Mul.flatten's costly copy of every Float.
-def _neg(e):
-    """``-e``: for a sum of monomials, sympy distributes the sign over the terms."""
-    if e.is_Add:
-        terms = e.args
-        if all(_monomial(t) is not None for t in terms):
-            return _add([_mul(sp.S.NegativeOne, t) for t in terms])
-    elif e.is_Mul and _monomial(e) is not None:
-        return _mul(sp.S.NegativeOne, e)
-    return -e
-
-
-_NOT_FINITE = (mlib.finf, mlib.fninf, mlib.fnan)
-
-
-def _plain(e) -> bool:
-    """A monomial (see bondgraph.equations._monomial) whose number, if any, is finite."""
-    m = _monomial(e)
-    if m is None:
-        return False
-    c = m[0]
-    return c is None or c.is_Rational or (c.is_Float and c._mpf_ not in _NOT_FINITE)
-
-
-def _scale(c, M: sp.Matrix) -> sp.Matrix:
-    """``c * M`` for a number ``c`` and a matrix of monomials (else ``c * M``)."""
-    c = sp.sympify(c)
-    rows = M.tolist()
-    if not (_plain(c) and c.is_Number) or not all(_plain(e) for row in rows for e in row):
-        return c * M
-    return sp.Matrix([[_mul(c, e) if e != 0 else e for e in row] for row in rows])
-
-
-def _matmul(A: sp.Matrix, B: sp.Matrix) -> sp.Matrix:
-    """``A * B``: each entry the sum of the non-zero products ``A_ik B_kj`` (k ascending),
-    as sympy's sparse product builds it, for matrices of monomials (else ``A * B``)."""
-    a, b = A.tolist(), B.tolist()
-    if A.cols != B.rows or not all(_plain(e) for row in a + b for e in row):
-        return A * B
-    n = A.cols
-    return sp.Matrix([[_add([_mul(a[i][k], b[k][j]) for k in range(n) if a[i][k] != 0 and b[k][j] != 0])
-                       for j in range(B.cols)] for i in range(A.rows)])
 
 
 def rot_x(a) -> sp.Matrix:

@@ -9,7 +9,9 @@ builds: these tests compare them with ``a * b`` and ``sp.Add(*terms)``
 structurally (``==``, ``srepr``, ``str``, argument order, hash) on random
 terms of every shape they accept and of shapes they must hand back to sympy
 (repeated symbols, zero, infinite and unit coefficients, numbers, Adds,
-functions, non-commutative symbols).
+functions, non-commutative symbols).  The matrix helpers the model builders
+use (``_matmul``, ``_scale``, ``_neg``) are compared entry by entry with
+sympy's Matrix product, scalar product and negation the same way.
 """
 from __future__ import annotations
 
@@ -18,7 +20,7 @@ import random
 import pytest
 import sympy as sp
 
-from bondgraph.equations import _add, _mul
+from bondgraph.equations import _add, _matmul, _mul, _neg, _scale
 
 
 def _same(a, b) -> None:
@@ -83,3 +85,48 @@ def test_fast_paths_taken():
     assert p.args[0] is c and p.args[1] is x  # built directly: sympy would hold a copy of c
     s = _add([_mul(sp.Float(-2.0), y), p, -x * y])
     _same(s, sp.Add(sp.Float(-2.0) * y, c * x, -x * y))
+
+
+def _entry(rng: random.Random):
+    r = rng.random()
+    if r < 0.2:
+        return rng.choice([sp.S.Zero, sp.Float(0.0)])
+    if r < 0.4:
+        return sp.Float(rng.uniform(-3, 3))
+    if r < 0.5:
+        return sp.Float(rng.choice([1.0, -1.0, 0.5]))
+    if r < 0.85:
+        return _monomial(rng, SYMS)
+    return rng.choice([sp.cos(SYMS[0]), SYMS[1] + SYMS[2], sp.Integer(2), sp.Rational(1, 3)])
+
+
+def _matrix(rng: random.Random, rows: int, cols: int):
+    return sp.Matrix(rows, cols, [_entry(rng) for _ in range(rows * cols)])
+
+
+def _same_matrix(A, B) -> None:
+    assert type(A) is type(B) and A.shape == B.shape
+    for a, b in zip(A, B):
+        _same(a, b)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_matrix_helpers_match_sympy(seed):
+    rng = random.Random(200 + seed)
+    for _ in range(60):
+        n, k, m = rng.choice([(3, 3, 1), (3, 3, 3), (1, 3, 1), (2, 1, 2)])
+        A, B = _matrix(rng, n, k), _matrix(rng, k, m)
+        _same_matrix(_matmul(A, B), A * B)
+        c = rng.choice([sp.Float(rng.uniform(-2, 2)), sp.Float(1e-200), sp.Integer(-1), sp.Rational(3, 2),
+                        rng.uniform(-2, 2)])
+        _same_matrix(_scale(c, A), c * A)
+        P = A * B  # sums of monomials
+        for e in list(A) + list(P):
+            _same(_neg(e), -e)
+    # products that cancel or underflow are stored as sympy stores them (S.Zero)
+    x = SYMS[0]
+    A = sp.Matrix([[sp.Float(1.0) * x, sp.Float(-1.0) * x]])
+    B = sp.Matrix([[sp.Integer(1)], [sp.Integer(1)]])
+    _same_matrix(_matmul(A, B), A * B)
+    A = sp.Matrix([[sp.Float(1e-300) * x, sp.Float(0.0)]])
+    _same_matrix(_scale(sp.Float(1e-300), A), sp.Float(1e-300) * A)

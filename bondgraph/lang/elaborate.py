@@ -30,6 +30,7 @@ from typing import Any, Callable
 import sympy as sp
 
 from ..errors import BgSyntaxError, BondGraphError, Diagnostic, ElaborationError, SourceSpan
+from ..equations import _neg, _negated, _product  # sympy-exact fast paths (issue 9, time to equations)
 from ..model import Model, paused_gc, t as TIME
 from . import ast
 from .parser import parse
@@ -240,7 +241,7 @@ def _vec3(v, name: str) -> sp.Matrix:
 
 def _skew(v):
     a = _vec3(v, "skew")
-    return sp.Matrix([[0, -a[2], a[1]], [a[2], 0, -a[0]], [-a[1], a[0], 0]])
+    return sp.Matrix([[0, _neg(a[2]), a[1]], [a[2], 0, _neg(a[0])], [_neg(a[1]), a[0], 0]])
 
 
 def _rotx(q):
@@ -1630,7 +1631,7 @@ class Elaborator:
     def ev_UnaryOp(self, e: ast.UnaryOp, scope: Scope):
         v, d = self.eval(e.operand, scope)
         v = self._to_sympy(v, e.operand.span)
-        return -v, d
+        return _negated(v), d
 
     def ev_BinOp(self, e: ast.BinOp, scope: Scope):
         a, da = self.eval(e.left, scope)
@@ -1671,7 +1672,7 @@ class Elaborator:
                         a = a[0, 0]
                     elif b.shape == (1, 1) and a.shape[1] != b.shape[0]:
                         b = b[0, 0]
-                return a * b, _mul_dim(da, db, 1)
+                return _product(a, b), _mul_dim(da, db, 1)
             if op == "/":
                 if isinstance(b, sp.MatrixBase):
                     if b.shape != (1, 1):
