@@ -251,6 +251,48 @@ def _negated(v):
     return -v
 
 
+def _xreplace(x, rule: dict):
+    """``x.xreplace(rule)`` for an expression or a Matrix, rebuilding the changed products and
+    sums of monomials through :func:`_mul` / :func:`_add` (the same result).
+
+    The .bg front end replaces the placeholders of signals in every element
+    value this way; sympy rebuilds each changed ``c*x`` through ``Mul.flatten``.
+    A product is folded factor by factor only when every new factor is a
+    monomial (for those the binary products give the n-ary product); any other
+    node is rebuilt with ``node.func(*args)`` as sympy does.
+    """
+    if isinstance(x, sp.MatrixBase):
+        if type(x) is not sp.MutableDenseMatrix:
+            return x.xreplace(rule)
+        return sp.Matrix(x.rows, x.cols, [_xrep(v, rule)[0] for v in x])
+    return _xrep(x, rule)[0] if rule else x
+
+
+def _xrep(e, rule: dict) -> tuple:
+    if e in rule:
+        return rule[e], True
+    args = e.args
+    if not args:
+        return e, False
+    new = []
+    changed = False
+    for a in args:
+        if isinstance(a, sp.Basic):
+            a, c = _xrep(a, rule)
+            changed |= c
+        new.append(a)
+    if not changed:
+        return e, False
+    if e.is_Mul and all(isinstance(a, sp.Expr) and _monomial(a) is not None for a in new):
+        r = new[0]
+        for a in new[1:]:
+            r = _mul(r, a)
+        return r, True
+    if e.is_Add:
+        return _add(new), True
+    return e.func(*new), True
+
+
 def _nonzero(e):
     """A product's entry as sympy's sparse matrices store it: a zero (also 0.0) is ``S.Zero``."""
     return sp.S.Zero if e.is_Number and e == 0 else e

@@ -11,7 +11,8 @@ terms of every shape they accept and of shapes they must hand back to sympy
 (repeated symbols, zero, infinite and unit coefficients, numbers, Adds,
 functions, non-commutative symbols).  The matrix helpers the model builders
 use (``_matmul``, ``_scale``, ``_neg``) are compared entry by entry with
-sympy's Matrix product, scalar product and negation the same way.
+sympy's Matrix product, scalar product and negation the same way, and
+``_xreplace`` (the .bg front end's signal substitution) with ``xreplace``.
 """
 from __future__ import annotations
 
@@ -20,7 +21,7 @@ import random
 import pytest
 import sympy as sp
 
-from bondgraph.equations import _add, _matmul, _mul, _neg, _scale
+from bondgraph.equations import _add, _matmul, _mul, _neg, _scale, _xreplace
 
 
 def _same(a, b) -> None:
@@ -130,3 +131,21 @@ def test_matrix_helpers_match_sympy(seed):
     _same_matrix(_matmul(A, B), A * B)
     A = sp.Matrix([[sp.Float(1e-300) * x, sp.Float(0.0)]])
     _same_matrix(_scale(sp.Float(1e-300), A), sp.Float(1e-300) * A)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_xreplace_matches_sympy(seed):
+    rng = random.Random(300 + seed)
+    ph = [sp.Symbol(f"\u27eaph{k}\u27eb", real=True) for k in range(4)]
+    pool = SYMS[:4] + ph
+    targets = SYMS + [sp.Float(2.5), sp.Integer(-1), SYMS[0] + SYMS[1], sp.cos(SYMS[2]), 2 * SYMS[3]]
+    for _ in range(150):
+        rule = {p: rng.choice(targets) for p in ph if rng.random() < 0.8}
+        terms = [_monomial(rng, pool) for _ in range(rng.randint(1, 4))]
+        e = rng.choice([
+            sp.Add(*terms), sp.Mul(*terms[:2]), sp.cos(terms[0]) * terms[-1], terms[0] ** 2 + terms[-1],
+            sp.Piecewise((terms[0], sp.Gt(terms[-1], 0)), (terms[0] * 2, True)),
+        ])
+        _same(_xreplace(e, rule), e.xreplace(rule))
+        M = _matrix(rng, 3, 3).xreplace({SYMS[0]: ph[0], SYMS[1]: ph[1]})
+        _same_matrix(_xreplace(M, rule), M.xreplace(rule))

@@ -30,7 +30,7 @@ from typing import Any, Callable
 import sympy as sp
 
 from ..errors import BgSyntaxError, BondGraphError, Diagnostic, ElaborationError, SourceSpan
-from ..equations import _neg, _negated, _product  # sympy-exact fast paths (issue 9, time to equations)
+from ..equations import _neg, _negated, _product, _xreplace  # sympy-exact fast paths (issue 9, time to equations)
 from ..model import Model, paused_gc, t as TIME
 from . import ast
 from .parser import parse
@@ -1953,7 +1953,7 @@ class Elaborator:
 
         def fix(x):
             if isinstance(x, (sp.Basic, sp.MatrixBase)):
-                return x.xreplace(sub)
+                return _xreplace(x, sub)
             if isinstance(x, list):
                 return [fix(v) for v in x]
             return x
