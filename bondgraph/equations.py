@@ -32,6 +32,8 @@ from typing import Any, Iterable
 
 import networkx as nx
 import sympy as sp
+from mpmath import libmp as mlib
+from sympy.core.basic import _args_sortkey
 
 from .causality import CausalGraph, assign_causality
 from .errors import BondGraphError, EquationError
@@ -75,6 +77,225 @@ def _partial(expr: sp.Expr, a: sp.Symbol) -> sp.Expr:
             return sp.S.Zero
         return sp.Mul(*args[:hit], _partial(args[hit], a), *args[hit + 1:])
     return sp.diff(expr, a)
+
+
+# mpmath values of the Floats that Mul.flatten treats specially (0, +-inf, nan)
+_SPECIAL_MPF = (mlib.fzero, mlib.finf, mlib.fninf, mlib.fnan)
+
+
+def _monomial(e) -> tuple | None:
+    """``(coefficient or None, symbols)`` of a number, a commutative Symbol, or a Mul of
+    commutative Symbols with or without a leading number; None for anything else."""
+    if e.is_Symbol:
+        return (None, (e,)) if e.is_commutative else None
+    if e.is_Mul:
+        args = e.args
+        if args[0].is_Number:
+            c, syms = args[0], args[1:]
+        else:
+            c, syms = None, args
+        for x in syms:
+            if not (x.is_Symbol and x.is_commutative):
+                return None
+        return c, syms
+    if e.is_Number:
+        return e, ()
+    return None
+
+
+def _mul(a: sp.Expr, b: sp.Expr) -> sp.Expr:
+    """``a * b``, built directly for a product of monomials with a Float coefficient.
+
+    For ``a`` and ``b`` each a number, a Symbol or a product of Symbols with
+    a leading number (``2.5*x``, ``-x*y``), at least one of them with a Float
+    coefficient, in distinct symbols, sympy's ``a * b`` is the Mul of the
+    product of the coefficients (computed with the same sympy arithmetic)
+    and the symbols in canonical order.  ``Mul.flatten`` gets there through
+    a fresh copy of the Float whose first assumption query (``is_zero``)
+    costs a full fact deduction (about 0.2 ms, a quarter of the derivation
+    time of a 64-link chain).  Every other case is ``a * b``.
+    """
+    ma = _monomial(a)
+    if ma is None:
+        return a * b
+    mb = _monomial(b)
+    if mb is None:
+        return a * b
+    (ca, sa), (cb, sb) = ma, mb
+    if not (sa or sb) or not ((ca is not None and ca.is_Float) or (cb is not None and cb.is_Float)):
+        return a * b  # numbers only, or no Float (sympy does not copy a Float then)
+    c = cb if ca is None else ca if cb is None else ca * cb
+    if not c.is_Float or c._mpf_ in _SPECIAL_MPF:
+        return a * b
+    if sa and sb:
+        syms = sa + sb
+        if len(set(syms)) != len(syms):
+            return a * b
+        syms = tuple(sorted(syms, key=_args_sortkey))
+    else:
+        syms = sa or sb
+    return sp.Mul._from_args((c,) + syms, True)
+
+
+def _plain_number(c) -> bool:
+    """A finite non-zero sympy Float or Rational other than 1 (a term's explicit coefficient)."""
+    if c.is_Float:
+        return c._mpf_ not in _SPECIAL_MPF
+    return c.is_Rational and c.p != 0 and c is not sp.S.One
+
+
+def _add(terms: list) -> sp.Expr:
+    """``sp.Add(*terms)``, built directly when the terms are monomials in distinct symbols.
+
+    A term may be a commutative Symbol, or a Mul of commutative Symbols with
+    or without a leading finite non-zero number (``2.5*x``, ``-x``, ``x*y``).
+    When no two terms share their symbols, ``Add.flatten`` combines nothing
+    and returns the terms sorted canonically; but on its way it rebuilds every
+    ``c*x`` through ``Mul`` (a fresh Float and its costly assumption
+    deduction, see :func:`_mul`).  Anything else goes to ``sp.Add``.
+    """
+    n = len(terms)
+    if n < 2:
+        return sp.Add(*terms)
+    seen = set()
+    for t in terms:
+        if t.is_Symbol:
+            if not t.is_commutative:
+                return sp.Add(*terms)
+            key = (t,)
+        elif t.is_Mul:
+            args = t.args
+            key = args[1:] if args[0].is_Number else args
+            if (args[0].is_Number and not _plain_number(args[0])) or not key or \
+                    not all(a.is_Symbol and a.is_commutative for a in key):
+                return sp.Add(*terms)
+        else:
+            return sp.Add(*terms)
+        seen.add(key)
+    if len(seen) != n:
+        return sp.Add(*terms)
+    return sp.Add._from_args(sorted(terms, key=_args_sortkey), True)
+
+
+# Matrix helpers for the model builders (bondgraph.mechanics, the .bg front end): the
+# same expressions as sympy's Matrix arithmetic, with _mul/_add for monomial entries.
+def _neg(e):
+    """``-e``: for a sum of monomials, sympy distributes the sign over the terms."""
+    if e.is_Add:
+        terms = e.args
+        if all(_monomial(t) is not None for t in terms):
+            return _add([_mul(sp.S.NegativeOne, t) for t in terms])
+    elif e.is_Mul and _monomial(e) is not None:
+        return _mul(sp.S.NegativeOne, e)
+    return -e
+
+
+_NOT_FINITE = (mlib.finf, mlib.fninf, mlib.fnan)
+
+
+def _plain(e) -> bool:
+    """A monomial (see bondgraph.equations._monomial) whose number, if any, is finite."""
+    m = _monomial(e)
+    if m is None:
+        return False
+    c = m[0]
+    return c is None or c.is_Rational or (c.is_Float and c._mpf_ not in _NOT_FINITE)
+
+
+def _scale(c, M: sp.Matrix) -> sp.Matrix:
+    """``c * M`` for a number ``c`` and a matrix of monomials (else ``c * M``)."""
+    c = sp.sympify(c)
+    if type(M) is not sp.MutableDenseMatrix or not (c.is_Number and _plain(c)):
+        return c * M
+    rows = M.tolist()
+    if not all(_plain(e) for row in rows for e in row):
+        return c * M
+    return sp.Matrix([[_nonzero(_mul(c, e)) if e != 0 else sp.S.Zero for e in row] for row in rows])
+
+
+def _matmul(A: sp.Matrix, B: sp.Matrix) -> sp.Matrix:
+    """``A * B``: each entry the sum of the non-zero products ``A_ik B_kj`` (k ascending),
+    as sympy's sparse product builds it, for matrices of monomials (else ``A * B``)."""
+    if type(A) is not sp.MutableDenseMatrix or type(B) is not sp.MutableDenseMatrix or A.cols != B.rows:
+        return A * B
+    a, b = A.tolist(), B.tolist()
+    if not all(_plain(e) for row in a + b for e in row):
+        return A * B
+    n = A.cols
+    return sp.Matrix([[_nonzero(_add([_mul(a[i][k], b[k][j]) for k in range(n) if a[i][k] != 0 and b[k][j] != 0]))
+                       for j in range(B.cols)] for i in range(A.rows)])
+
+
+def _product(a, b):
+    """``a * b`` for numbers, expressions and matrices (the ``*`` of the .bg front end), through
+    the fast paths above where they apply: the same value as ``a * b``."""
+    ma, mb = isinstance(a, sp.MatrixBase), isinstance(b, sp.MatrixBase)
+    if ma and mb:
+        return _matmul(a, b)
+    if ma or mb:
+        M, c = (a, b) if ma else (b, a)
+        if isinstance(c, sp.Basic) and c.is_Number:
+            return _scale(c, M)
+        return a * b
+    if isinstance(a, sp.Expr) and isinstance(b, sp.Expr):
+        return _mul(a, b)
+    return a * b
+
+
+def _negated(v):
+    """``-v`` for an expression or a matrix, through the fast paths above (the same value)."""
+    if isinstance(v, sp.MatrixBase):
+        return _scale(sp.S.NegativeOne, v)
+    if isinstance(v, sp.Expr):
+        return _neg(v)
+    return -v
+
+
+def _xreplace(x, rule: dict):
+    """``x.xreplace(rule)`` for an expression or a Matrix, rebuilding the changed products and
+    sums of monomials through :func:`_mul` / :func:`_add` (the same result).
+
+    The .bg front end replaces the placeholders of signals in every element
+    value this way; sympy rebuilds each changed ``c*x`` through ``Mul.flatten``.
+    A product is folded factor by factor only when every new factor is a
+    monomial (for those the binary products give the n-ary product); any other
+    node is rebuilt with ``node.func(*args)`` as sympy does.
+    """
+    if isinstance(x, sp.MatrixBase):
+        if type(x) is not sp.MutableDenseMatrix:
+            return x.xreplace(rule)
+        return sp.Matrix(x.rows, x.cols, [_xrep(v, rule)[0] for v in x])
+    return _xrep(x, rule)[0] if rule else x
+
+
+def _xrep(e, rule: dict) -> tuple:
+    if e in rule:
+        return rule[e], True
+    args = e.args
+    if not args:
+        return e, False
+    new = []
+    changed = False
+    for a in args:
+        if isinstance(a, sp.Basic):
+            a, c = _xrep(a, rule)
+            changed |= c
+        new.append(a)
+    if not changed:
+        return e, False
+    if e.is_Mul and all(isinstance(a, sp.Expr) and _monomial(a) is not None for a in new):
+        r = new[0]
+        for a in new[1:]:
+            r = _mul(r, a)
+        return r, True
+    if e.is_Add:
+        return _add(new), True
+    return e.func(*new), True
+
+
+def _nonzero(e):
+    """A product's entry as sympy's sparse matrices store it: a zero (also 0.0) is ``S.Zero``."""
+    return sp.S.Zero if e.is_Number and e == 0 else e
 
 
 def _contains(expr: sp.Expr, a: sp.Symbol) -> bool:
@@ -384,7 +605,7 @@ class EquationSystem:
         for s in self.states:
             v = s.initial
             if isinstance(v, sp.Basic):
-                v = float(v.subs(subs))
+                v = float(_at(v, subs))
             x0.append(float(v))
         x0 = np.array(x0, dtype=float)
         carried = {}
@@ -430,7 +651,7 @@ class EquationSystem:
             elif el.initial is not None:
                 init = el.initial
                 m = sp.Matrix(init) if isinstance(init, (list, tuple, sp.MatrixBase)) else sp.Matrix([init] * el.dim)
-                targets.append((name, el, k, float(sp.sympify(m[k]).subs(subs))))
+                targets.append((name, el, k, float(_at(sp.sympify(m[k]), subs))))
         if not targets:
             return x0
         free = []
@@ -454,7 +675,7 @@ class EquationSystem:
             out = []
             for _name, el, k, _v in targets:
                 b = el.bonds[0]
-                M = sp.Matrix(el.value).subs(subs)
+                M = _at(sp.Matrix(el.value), subs)
                 if el.kind == "I":
                     sig = 1 if b.points_into(el) else -1
                     f = np.array([vals[str(s)] for s in b.flow], dtype=float)
@@ -836,7 +1057,7 @@ class _Builder:
                 sign = neg if b.points_into(el) else -neg
                 for acc, x in zip(terms, getattr(b, summed)):
                     acc.append(sign * x)
-        self.add_vec(list(getattr(strong, summed)), [sp.Add(*acc) for acc in terms], el.name)
+        self.add_vec(list(getattr(strong, summed)), [_add(acc) for acc in terms], el.name)
 
     def virtual(self) -> None:
         order = {el: k for k, el in enumerate(self.model.elements.values())}
@@ -920,8 +1141,8 @@ class _Builder:
                 else:
                     raise EquationError(f"'{a}' in the equation of '{v}' is not defined", span=eq.span,
                                         path=eq.origin)
-                terms.append(d * da)
-            total = sp.Add(*terms) if terms else sp.Integer(0)
+                terms.append(_mul(d, da))
+            total = _add(terms) if terms else sp.Integer(0)
             if eq.kind == "assign":
                 self.add(dot(v), total, "assign", eq.origin)
             else:
@@ -1016,6 +1237,19 @@ class _Builder:
         return known
 
 
+def _at(expr, subs: dict):
+    """``expr.subs(subs)`` with ``subs`` cut down to the symbols ``expr`` contains.
+
+    The same result: ``subs`` applies the pairs one at a time in an order of
+    their own (a total order on the keys, which the other keys do not
+    change), and a pair whose symbol is absent changes nothing.  But it
+    sympifies, sorts and tries every pair: a model has thousands of
+    parameters (the 56-DOF robot's ``initial_state`` took 1.5 s in
+    ``generate_c`` for 67 initial values).
+    """
+    return expr.subs({a: subs[a] for a in expr.free_symbols if a in subs})
+
+
 def _span_of(model: Model, cg: CausalGraph | None, origin: str):
     el = model.elements.get(origin)
     if el is not None:
@@ -1065,7 +1299,7 @@ def _matvec(M: sp.Matrix, v: list, transpose: bool = False) -> list:
         raise EquationError(f"internal error: a {len(rows)}x{len(rows[0])} matrix times a vector of {len(v)}")
     out = []
     for row in rows:
-        out.append(sp.Add(*[m * x for m, x in zip(row, v) if m != 0 and x != 0]))
+        out.append(_add([_mul(m, x) for m, x in zip(row, v) if m != 0 and x != 0]))
     return out
 
 
@@ -1105,7 +1339,12 @@ def sort_equations(eqs: list[Equation], known: set) -> list:
 
 def _by_name(syms) -> list:
     """``syms`` (a set) as a list in a fixed order: a set's order changes with PYTHONHASHSEED."""
-    return sorted(syms, key=str)
+    return sorted(syms, key=_name_key)
+
+
+def _name_key(s) -> str:
+    """``str(s)`` (the sort key of :func:`_by_name`), without the printer for a plain Symbol."""
+    return s.name if type(s) is sp.Symbol else str(s)
 
 
 def _subgraph(g: nx.DiGraph, nodes: list) -> nx.DiGraph:

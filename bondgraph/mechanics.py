@@ -26,6 +26,7 @@ from typing import Any, Sequence
 
 import sympy as sp
 
+from .equations import _add, _matmul, _mul, _neg, _scale  # noqa: F401  (sympy-exact fast paths)
 from .errors import Diagnostic, ElaborationError
 from .model import Element, Model, paused_gc
 
@@ -36,7 +37,7 @@ __all__ = ["cross", "rot_x", "rot_y", "rot_z", "mdh_rotation", "mdh_origin", "Li
 def cross(r: Sequence) -> sp.Matrix:
     """The cross-product matrix: ``cross(r) * w == r x w``."""
     x, y, z = (sp.sympify(c) for c in r)
-    return sp.Matrix([[0, -z, y], [z, 0, -x], [-y, x, 0]])
+    return sp.Matrix([[0, _neg(z), y], [z, 0, _neg(x)], [_neg(y), x, 0]])
 
 
 def rot_x(a) -> sp.Matrix:
@@ -80,15 +81,17 @@ def add_ejs_t(m: Model, name: str, omega_junction: Element, inertia_state: sp.Ma
     Written as a modulated skew 'resistance' ``e = -[p]x w`` with ``p = J w``
     (the momentum), which is a one-port gyrator: its power ``w . e`` is zero.
     """
-    p = sp.Matrix(inertia_state)
-    el = m.R(name, -cross(p), dim=3, causality="resistance", ejs=True)
+    x, y, z = sp.Matrix(inertia_state)
+    # -cross(p), written out (sympy's -(-z) is z again: Float negation is exact)
+    el = m.R(name, sp.Matrix([[0, z, _neg(y)], [_neg(z), 0, x], [y, _neg(x), 0]]), dim=3,
+             causality="resistance", ejs=True)
     m.bond(omega_junction, el)
     return el
 
 
 def add_ejs_f(m: Model, name: str, velocity_junction: Element, omega: sp.Matrix, mass) -> Element:
     """EJS-F: the gyroscopic force ``w x (m v)``, ``e = m [w]x v``."""
-    el = m.R(name, mass * cross(omega), dim=3, causality="resistance", ejs=True)
+    el = m.R(name, _scale(mass, cross(omega)), dim=3, causality="resistance", ejs=True)
     m.bond(velocity_junction, el)
     return el
 
@@ -152,7 +155,7 @@ def add_link(m: Model, name: str, prev: LinkPorts, *, alpha, a, d, theta_offset=
     Iw = m.I(f"{name}.J", J, dim=3, domain="rot3")
     m.bond(w, Iw)
     omega = m.flow(w)
-    add_ejs_t(m, f"{name}.ejsT", w, J * omega)
+    add_ejs_t(m, f"{name}.ejsT", w, _matmul(J, omega))
     # --- translational: v_i (in frame i) = R v_i^{i-1}
     rv = m.TF(f"{name}.Rv", Ri_prev, orthogonal=True, domain="trans3")
     m.bond(prev.velocity, rv)
@@ -170,7 +173,7 @@ def add_link(m: Model, name: str, prev: LinkPorts, *, alpha, a, d, theta_offset=
     if gravity is not None:
         R0i = m.define(f"{name}.R0", prev.rotation_world * Rprev_i) if prev.rotation_world is not None else None
         g0 = sp.Matrix(gravity)
-        grav = m.Se(f"{name}.g", mass * (R0i.T * g0), dim=3, domain="trans3")
+        grav = m.Se(f"{name}.g", _scale(mass, _matmul(R0i.T, g0)), dim=3, domain="trans3")
         m.bond(grav, vc)
     pn = m.junction0(f"{name}.pn", 3, domain="trans3")   # v_next = v_c + w x r_{c,next}
     m.bond(vc, pn)
