@@ -54,6 +54,19 @@ static inline int bg_lu_solve(int n, double *A, double *b, int *piv)
     return 0;
 }
 
+/* The dense fallback of a static sparse LU (bondgraph/codegen/blocksolve.py):
+ * A (n*n, row-major) is zeroed and given the m entries val[k] at positions
+ * pos[k] (row * n + column) and 1.0 at the nu positions unit[k]; then
+ * bg_lu_solve(n, A, b, piv).  pos or unit may be 0 when m or nu is. */
+static inline int bg_scatter_lu_solve(int n, int m, const int *pos, const double *val, int nu,
+                                      const int *unit, double *A, double *b, int *piv)
+{
+    for (int i = 0; i < n * n; ++i) A[i] = 0.0;
+    for (int k = 0; k < m; ++k) A[pos[k]] = val[k];
+    for (int k = 0; k < nu; ++k) A[unit[k]] = 1.0;
+    return bg_lu_solve(n, A, b, piv);
+}
+
 /* ------------------------------------------------------------------
  * Robust Newton for the nonlinear algebraic loops of generated models.
  *

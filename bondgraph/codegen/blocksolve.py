@@ -45,6 +45,8 @@ import heapq
 import os
 from dataclasses import dataclass
 
+import re
+
 import networkx as nx
 import sympy as sp
 
@@ -62,6 +64,9 @@ CLUSTER_SIZES = (1, 2, 4, 6)
 GAIN = 0.95
 #: a multiplier above this (or not finite) sends the block to the dense fallback
 MAX_MULTIPLIER = 1e12
+#: the smaller structured C code (no +-1 products, no copies, no dead second pass); False: the
+#: plain form, for the line counts of docs/benchmarks.md only
+SHRINK = True
 #: local tear counts above this get no dense fallback (its matrix would not fit): a failed pivot is an error
 MAX_FALLBACK = 1200
 
@@ -564,7 +569,10 @@ def _plan(b) -> Plan | None:
 
 
 # ------------------------------------------------------------------ emission
-def emit_solve(plan: Plan, rows: list, res: list[str], emit) -> tuple[list[str], list[str], dict]:
+_NUMBER = re.compile(r"\d+(?:\.\d*)?(?:e[-+]?\d+)?")
+_NAME = re.compile(r"[A-Za-z_]\w*(?:\[\d+\])?")
+def emit_solve(plan: Plan, rows: list, res: list[str], emit, prefix: str = "_",
+               entry=None) -> tuple[list[str], list[str], dict]:
     """Straight-line sparse LU of the Newton matrix of ``plan.block``.
 
     ``rows[i]`` are the (column, expression) entries of row i (from
@@ -573,15 +581,18 @@ def emit_solve(plan: Plan, rows: list, res: list[str], emit) -> tuple[list[str],
     names of the solution ``x`` (``J x = r``; the tears are ``-x``) by column
     , the names of the multipliers to check (finite, at most
     :data:`MAX_MULTIPLIER` in magnitude) and the matrix entries
-    ``{(row, col): name}`` (for the dense fallback).
+    ``{(row, col): name}`` (for the dense fallback).  Locals are named
+    ``<prefix><kind><count>``; ``entry(lhs, rhs)``, when given, writes the
+    matrix entries instead of ``emit`` (the C backend also stores them).
     """
     cur: dict = {}
     count = [0]
 
-    def new(prefix: str) -> str:
+    def new(kind: str) -> str:
         count[0] += 1
-        return f"_{prefix}{count[0]}"
+        return f"{pre}{kind}{count[0]}"
 
+    pre = prefix
     one = {"1", "1.0", "(1)", "(1.0)"}
     for i, row in enumerate(rows):
         for k, c in row:
@@ -589,7 +600,10 @@ def emit_solve(plan: Plan, rows: list, res: list[str], emit) -> tuple[list[str],
                 cur[(i, k)] = "1.0"
             else:
                 nm = new("a")
-                emit(nm, c)
+                if entry is None:
+                    emit(nm, c)
+                else:
+                    nm = entry(nm, c)
                 cur[(i, k)] = nm
     orig = dict(cur)
     b = {i: res[i] for i in range(len(rows))}
@@ -605,8 +619,7 @@ def emit_solve(plan: Plan, rows: list, res: list[str], emit) -> tuple[list[str],
             nm = new("ip")
             emit(nm, f"1.0/{piv}")
             inv[k] = nm
-            if not below:
-                checks.append(nm)
+        checked = False
         for i in below:
             a_ik = cur.get((i, k))
             if a_ik is None:
@@ -617,6 +630,7 @@ def emit_solve(plan: Plan, rows: list, res: list[str], emit) -> tuple[list[str],
                 lik = new("l")
                 emit(lik, f"{a_ik}*{inv[k]}")
                 checks.append(lik)
+                checked = True
             for j in right:
                 a_kj = cur.get((p, j))
                 if a_kj is None:
@@ -630,6 +644,8 @@ def emit_solve(plan: Plan, rows: list, res: list[str], emit) -> tuple[list[str],
             nm = new("b")
             emit(nm, f"{b[i]} - {prod}")
             b[i] = nm
+        if inv[k] is not None and not checked:  # the pivot's inverse is not in a checked multiplier
+            checks.append(inv[k])
     x: dict = {}
     for p, k, below, right in reversed(plan.steps):
         terms = [b[p]]
@@ -693,47 +709,366 @@ def emit_python(plan: Plan, original, nm, lines: list[str], indent: str) -> None
     lines.extend(body)
 
 
-def emit_c(em, plan: Plan, original, ind: str, singular: int, nan: int) -> None:
-    """The C backend's code of a linear block solved by ``plan`` (see ``c._Emitter.block``)."""
-    from .python import emit_tangents
+def _signed(text: str) -> tuple[int, str]:
+    """A printed number or name as (sign, magnitude text): ``"-2.0"`` -> (-1, ``"2.0"``)."""
+    if text.startswith("-") and _NUMBER.fullmatch(text[1:]):
+        return -1, text[1:]
+    return 1, text
 
-    nm, L = em.nm, em.lines
+
+def _product(a: tuple, b: tuple) -> tuple[int, str]:
+    """(sign, text) of the product of two signed factors, without multiplications by 1.0."""
+    sign = a[0] * b[0]
+    if not SHRINK:
+        return 1, f"{_value(a)}*{_value(b)}"
+    if a[1] == "1.0":
+        return sign, b[1]
+    if b[1] == "1.0":
+        return sign, a[1]
+    return sign, f"{a[1]}*{b[1]}"
+
+
+def _sum(terms: list) -> str:
+    """C text of the sum of signed terms, in order (``a + -b`` is written ``a - b``: the same IEEE result)."""
+    out = ""
+    for sign, t in terms:
+        if not out:
+            out = t if sign > 0 else f"-{t}"
+        else:
+            out += f" + {t}" if sign > 0 else f" - {t}"
+    return out or "0.0"
+
+
+def _value(term: tuple) -> str:
+    return term[1] if term[0] > 0 else f"-{term[1]}"
+
+
+def tangent_code(b, expr, emit, prefix: str) -> list[list[tuple[int, str]]]:
+    """Forward-mode tangents of ``b`` (as :func:`bondgraph.codegen.python.emit_tangents`), smaller.
+
+    The same sums of the same products in the same order, so the same
+    numbers, but: no multiplication by a partial of +-1 (a copy or a sign
+    change), and a tangent that is one signed copy of another (or of a
+    partial, or a constant) is that value itself, with no local of its own.
+    Locals: ``<prefix>pd<n>`` (partials), ``<prefix>g<i>_<k>`` (tangents).
+    Returns, per residual, the (column, C text) entries of the Newton matrix.
+    """
+    index = {tv: k for k, tv in enumerate(b.tears)}
+    tangent: dict = {}  # (inner variable, tear k) -> (sign, text)
+    counter = [0]
+
+    def partial_names(parts):
+        out = []
+        for a, d in parts:
+            if d.is_Number:
+                out.append((a, _signed(expr(d))))
+            else:
+                counter[0] += 1
+                pn = f"{prefix}pd{counter[0]}"
+                emit(pn, expr(d))
+                out.append((a, (1, pn)))
+        return out
+
+    def terms(pn, k):
+        out = []
+        for a, d in pn:
+            j = index.get(a)
+            if j is not None:
+                if j == k:
+                    out.append(d)
+            elif (b.masks.get(a, 0) >> k) & 1:
+                out.append(_product(d, tangent[(a, k)]))
+        return out
+
+    for i, (a, parts) in enumerate(zip(b.inner, b.partials)):
+        pn = partial_names(parts)
+        for k in _bits(b.masks[a.symbol]):
+            ts = terms(pn, k)
+            if not SHRINK:
+                lhs = f"{prefix}g{i}_{k}"
+                emit(lhs, _sum(ts))
+                tangent[(a.symbol, k)] = (1, lhs)
+            elif len(ts) == 1 and (_NAME.fullmatch(ts[0][1]) or _NUMBER.fullmatch(ts[0][1])):
+                tangent[(a.symbol, k)] = ts[0]
+            elif len(ts) == 1:
+                lhs = f"{prefix}g{i}_{k}"
+                emit(lhs, ts[0][1])
+                tangent[(a.symbol, k)] = (ts[0][0], lhs)
+            else:
+                lhs = f"{prefix}g{i}_{k}"
+                emit(lhs, _sum(ts))
+                tangent[(a.symbol, k)] = (1, lhs)
+    rows = []
+    for parts, mask in zip(b.res_partials, b.res_masks):
+        pn = partial_names(parts)
+        row = []
+        for k in _bits(mask):
+            ts = terms(pn, k)
+            if ts:
+                row.append((k, _sum(ts)))
+        rows.append(row)
+    return rows
+
+
+def _reads(b) -> set:
+    """Symbols the expressions of block ``b`` read (inner assignments and residuals)."""
+    out: set = set()
+    for a in b.inner:
+        out |= a.expr.free_symbols
+    for r in b.residuals:
+        out |= r.free_symbols
+    return out
+
+
+def work_need(plan: Plan) -> int:
+    """Doubles of ``work`` (from its first free offset) that :func:`emit_c` uses for ``plan``."""
+    n = plan.block.size
+    entries = sum(bin(m).count("1") for m in plan.block.res_masks)
+    return entries + n + (n * n if n <= MAX_FALLBACK else 0)
+
+
+_DEFINES = re.compile(r"\s*const double (\w+) = ")
+_STORES = re.compile(r"\s*(work\[\d+\]) = ")
+_SLOT = re.compile(r"work\[\d+\]")
+_BLOCK_LOCAL = re.compile(r"\b(?:v\d+|b\d+_[a-z]+\d+(?:_\d+)?)\b")
+#: the order in which :func:`_schedule` pulls the parts of a block (each after what it reads)
+_PULL = ("elimination", "fallback", "tears", "inner, again", "inner, tears = 0", "residuals", "tangents")
+
+
+def _schedule(lines: list[str], sections: list) -> list[str]:
+    """The statements of one structured block, each just before its first reader (depth first).
+
+    Statements are pulled part by part in :data:`_PULL` order, each after
+    the statements it reads, so that a value is computed close to where it is
+    used: in a chunked function, fewer values cross a chunk boundary through
+    ``work``.  Only the order of independent statements changes, so no number.
+    The fallback item (no name of its own) reads every value stored in
+    ``work``; the tears read after it.
+    """
+    name = []
+    index: dict = {}
+    for i, line in enumerate(lines):
+        m = _DEFINES.match(line) or _STORES.match(line)
+        name.append(m.group(1) if m else None)
+        if m:
+            index[m.group(1)] = i
+    stores = [i for i, line in enumerate(lines) if name[i] and "work[" in line.split(" = ", 2)[-2]]
+    fallback = [i for i in range(len(lines)) if name[i] is None]
+    deps = []
+    for i, line in enumerate(lines):
+        rhs = line.split(" = ", 1)[1] if name[i] else line
+        d = [index[v] for v in _BLOCK_LOCAL.findall(rhs) if v in index and index[v] != i]
+        if name[i] is not None and ": -work[" not in rhs:
+            d += [index[v] for v in _SLOT.findall(rhs) if v in index and index[v] != i]
+        if name[i] is None:
+            d += stores
+        elif ": -work[" in rhs:
+            d += fallback
+        deps.append(d)
+    done = [False] * len(lines)
+    out = []
+    by_part = {part: (a, e) for part, a, e in sections}
+    roots = []
+    for part in _PULL:
+        a, e = by_part.get(part, (0, 0))
+        roots += range(a, e)
+    for root in roots + list(range(len(lines))):
+        if done[root]:
+            continue
+        done[root] = True
+        stack = [(root, iter(deps[root]))]
+        while stack:
+            node, it = stack[-1]
+            for d in it:
+                if not done[d]:
+                    done[d] = True
+                    stack.append((d, iter(deps[d])))
+                    break
+            else:
+                stack.pop()
+                out.append(lines[node])
+    return out
+
+
+def emit_c(em, plan: Plan, original, ind: str, singular: int, nan: int, live=None) -> None:
+    """The C backend's code of a linear block solved by ``plan``, as single statements.
+
+    Every statement is a ``const double`` at function scope named
+    ``b<block>_<kind><n>`` (or a program local ``v<n>``) and assigned once,
+    so that a chunked function may be cut anywhere (``c._split_items``):
+
+    1. the inner variables at tears = 0 (those the residuals, the partials or
+       the second pass read);
+    2. the residuals, each also stored in ``work`` (R);
+    3. the tangents (:func:`tangent_code`) and the Newton matrix entries, each
+       also stored in ``work`` (E);
+    4. the static sparse LU (:func:`emit_solve`); its multipliers' checks are
+       folded into flags ``b<block>_ok<n>``;
+    5. one item: when a check failed, the dense LU with partial pivoting of
+       the matrix rebuilt from E and two static position tables
+       (``bg_scatter_lu_solve``), its solution left in R;
+    6. the tears (``-x``, or ``-R`` after the fallback);
+    7. the inner variables again, with the tears, only those that depend on
+       a tear and that ``live`` (the symbols read after this block, None: all)
+       or another of them needs; the others keep their first value.
+    """
+    from .c import _AGAIN, _TEAR_MARK
+
+    nm, L = em.nm, []
     b = plan.block
     n = b.size
     bid = em.block_id[id(original)]
-    L.append(f"{ind}/* block {bid}: linear, {original.size} tear(s), solved with {n} local tears in "
-             f"{plan.groups} groups by a static sparse LU */")
-    tn = [nm.new(tv) for tv in b.tears]
-    em.declare(tn, ind, zero=True)
-    em.declare([nm.new(a.symbol) for a in b.inner], ind)
-    L.append(f"{ind}{{")
-    ii = ind + "    "
-    body = [f"{ii}{nm.names[a.symbol]} = {nm.expr(a.expr)};" for a in b.inner]
-    L.extend(body)
-    res = [f"r{i}_" for i in range(n)]
-    L.extend(f"{ii}const double r{i}_ = {nm.expr(r)};" for i, r in enumerate(b.residuals))
+    P = f"b{bid}_"
+    stats = em.block_stats.setdefault("structured", {})
 
-    def emit(lhs, rhs):
-        L.append(f"{ii}const double {lhs} = {rhs};")
+    sections: list = []  # (part, first line, end)
 
-    rows = emit_tangents(b, nm.expr, emit)
-    xs, checks, orig = emit_solve(plan, rows, res, emit)
-    L.append(f"{ii}int ok_ = 1;")
-    L.extend(ii + s for s in _check_lines(checks, "c", "ok_"))
-    L.append(f"{ii}if (ok_) {{")
-    L.extend(f"{ii}    {t} = -{x};" for t, x in zip(tn, xs))
-    L.append(f"{ii}}} else {{ /* a zero or tiny pivot of the static order: dense LU with pivoting */")
-    i3 = ii + "    "
-    if n <= MAX_FALLBACK:
-        L.extend(em.matrices(n, 1, i3))
-        L.append(f"{i3}for (int i_ = 0; i_ < {n * n}; ++i_) J0_[i_] = 0.0;")
-        L.extend(f"{i3}J0_[{i * n + k}] = {c};" for (i, k), c in sorted(orig.items()))
-        L.extend(f"{i3}r_[{i}] = {r};" for i, r in enumerate(res))
-        L.append(f"{i3}{{ int rc_ = bg_lu_solve({n}, J0_, r_, piv_); "
-                 f"if (rc_) BG__FAIL({bid}, rc_ == 2 ? {nan} : {singular}); }}")
-        L.extend(f"{i3}{t} = -r_[{k}];" for k, t in enumerate(tn))
-    else:
-        L.append(f"{i3}BG__FAIL({bid}, {singular});")
-    L.append(f"{ii}}}")
-    L.extend(body)
-    L.append(f"{ind}}}")
+    def tally(part: str, start: int) -> None:
+        stats[part] = stats.get(part, 0) + sum(x.count("\n") + 1 for x in L[start:])
+        sections.append((part, start, len(L)))
+
+    def define(lhs: str, rhs: str) -> None:
+        L.append(f"{ind}const double {lhs} = {rhs};")
+
+    base = em.base
+    n_entries = sum(bin(m).count("1") for m in b.res_masks)
+    eo, ro, jo = base, base + n_entries, base + n_entries + n
+    em.work = max(em.work, base + work_need(plan))
+    em.lines.append(f"{ind}/* block {bid}: linear, {original.size} tear(s), solved with {n} local tears in "
+                    f"{plan.groups} groups by a static sparse LU */")
+    # which inner variables each pass needs
+    inner_syms = [a.symbol for a in b.inner]
+    pos = {s: i for i, s in enumerate(inner_syms)}
+    tear_set = set(b.tears)
+    depends = [b.masks[s] != 0 for s in inner_syms]
+    later = set(inner_syms) | tear_set if live is None or not SHRINK else live
+    need2 = [False] * len(inner_syms)
+    tear_needed = [tv in later for tv in b.tears]
+    for i in reversed(range(len(inner_syms))):
+        if inner_syms[i] in later:
+            need2[i] = True
+        if need2[i] and depends[i]:
+            for s in b.inner[i].expr.free_symbols:
+                j = pos.get(s)
+                if j is not None:
+                    need2[j] = True
+                elif s in tear_set:
+                    tear_needed[b.tears.index(s)] = True
+    need1 = [need2[i] and not depends[i] for i in range(len(inner_syms))]
+    if not SHRINK:
+        need1 = [True] * len(inner_syms)
+        depends = [True] * len(inner_syms)
+    seeds: set = set()
+    for r in b.residuals:
+        seeds |= r.free_symbols
+    for parts in list(b.partials) + list(b.res_partials):
+        for _a, d in parts:
+            if not d.is_Number:
+                seeds |= d.free_symbols
+    for i in reversed(range(len(inner_syms))):
+        if inner_syms[i] in seeds:
+            need1[i] = True
+        if need1[i]:
+            for s in b.inner[i].expr.free_symbols:
+                j = pos.get(s)
+                if j is not None:
+                    need1[j] = True
+    # 1. the inner variables at tears = 0: each printed once with the tears as marks
+    for k, tv in enumerate(b.tears):
+        nm.names[tv] = f"@T{k}@"
+    first = [nm.fresh(s) for s in inner_syms]
+    texts = [nm.expr(a.expr) if (need1[i] or need2[i]) else None for i, a in enumerate(b.inner)]
+    start = len(L)
+    for i, (lhs, text) in enumerate(zip(first, texts)):
+        if need1[i]:
+            define(lhs, _TEAR_MARK.sub("0.0", text))
+    tally("inner, tears = 0", start)
+    for tv in b.tears:
+        nm.names[tv] = "0.0"
+    # 2. residuals
+    start = len(L)
+    res = [f"{P}r{i}" for i in range(n)]
+    for i, r in enumerate(b.residuals):
+        L.append(f"{ind}const double {P}r{i} = work[{ro + i}] = {nm.expr(r)};")
+    tally("residuals", start)
+    # 3. tangents and matrix entries
+    start = len(L)
+    rows = tangent_code(b, nm.expr, define, P)
+    tally("tangents", start)
+    start = len(L)
+    stored: list = []  # (position in the dense matrix, value name) in E order
+
+    def entry(lhs: str, rhs: str) -> str:
+        slot = f"work[{eo + len(stored)}]"
+        L.append(f"{ind}{slot} = {rhs};")
+        stored.append(slot)
+        return slot
+
+    xs, checks, orig = emit_solve(plan, rows, res, define, P, entry)
+    # the entries in the order of the elimination's pivot rows (group by group)
+    rank = {p: r for r, (p, _k, _b, _r) in enumerate(plan.steps)}
+    row_of = {c: i for (i, _k), c in orig.items()}
+    L[start:start + len(stored)] = sorted(L[start:start + len(stored)],
+                                          key=lambda x: rank[row_of[x.split(" = ", 1)[0].strip()]])
+    where = {c: i * n + k for (i, k), c in orig.items() if c != "1.0"}
+    units = sorted(i * n + k for (i, k), c in orig.items() if c == "1.0")
+    # 4. fold the checks into flags, each right after its last multiplier
+    lim = repr(MAX_MULTIPLIER)
+    flag = None
+    at = {m.group(1): i for i, m in ((i, _DEFINES.match(x)) for i, x in enumerate(L)) if i >= start and m}
+    flags = []
+    for j in range(0, len(checks), 16):
+        part = " && ".join(f"fabs({c}) <= {lim}" for c in checks[j:j + 16])
+        new = f"{P}ok{j // 16}"
+        flags.append((max(at[c] for c in checks[j:j + 16]) + 1,
+                      f"{ind}const double {new} = {f'{flag} != 0.0 && {part}' if flag else part};"))
+        flag = new
+    for i, line in reversed(flags):
+        L.insert(i, line)
+    tally("elimination", start)
+    # 5. the dense fallback
+    start = len(L)
+    if flag is not None:
+        if n <= MAX_FALLBACK:
+            pos_e = ", ".join(str(where[c]) for c in stored)
+            tab = [f"static const int E_[{len(stored)}] = {{{pos_e}}};" if stored else "",
+                   f"static const int U_[{len(units)}] = {{{', '.join(map(str, units))}}};" if units else ""]
+            L.append(f"{ind}if ({flag} == 0.0) {{ /* a zero or tiny pivot of the static order: dense LU "
+                     f"with pivoting */ {' '.join(t for t in tab if t)} int piv_[{n}]; "
+                     f"int rc_ = bg_scatter_lu_solve({n}, {len(stored)}, {'E_' if stored else '0'}, "
+                     f"work + {eo}, {len(units)}, {'U_' if units else '0'}, work + {jo}, work + {ro}, piv_); "
+                     f"if (rc_) BG__FAIL({bid}, rc_ == 2 ? {nan} : {singular}); }}")
+        else:
+            L.append(f"{ind}if ({flag} == 0.0) BG__FAIL({bid}, {singular});")
+    tally("fallback", start)
+    # 6. tears
+    start = len(L)
+    tears = []
+    for k, tv in enumerate(b.tears):
+        if not tear_needed[k]:
+            tears.append(None)
+            nm.names[tv] = f"@unused {tv}@"
+            continue
+        tears.append(nm.fresh(tv))
+        if flag is not None and n <= MAX_FALLBACK:
+            define(tears[-1], f"{flag} != 0.0 ? -{xs[k]} : -work[{ro + k}]")
+        else:
+            define(tears[-1], f"-{xs[k]}")
+    tally("tears", start)
+    # 7. the inner variables again, with the tears
+    start = len(L)
+    second: dict = {}
+    for i, s in enumerate(inner_syms):
+        if need2[i] and depends[i]:
+            second[first[i]] = nm.fresh(s)
+        elif not need2[i]:
+            nm.names[s] = f"@unused {s}@"  # a compile error if ever read
+
+    def again(m):
+        return tears[int(m.group(1))] if m.group(1) is not None else second.get(m.group(0), m.group(0))
+
+    for i, (old, text) in enumerate(zip(first, texts)):
+        if old in second:
+            define(second[old], _AGAIN.sub(again, text))
+    tally("inner, again", start)
+    em.lines.extend(_schedule(L, sections))

@@ -266,6 +266,9 @@ class _Emitter:
         # right away, so no value stays live to the end of a huge function
         self.sinks: dict = {}
         self.tangents = 0  # doubles of G (flat linear blocks' tangents), after V in work
+        # symbols read after each step (by id of the step), for the structured solve's second pass
+        self.later: dict = {}
+        self.block_stats: dict = {}  # lines per part of the structured solves (benchmarks)
 
     def sink(self, sym, statement: str) -> None:
         self.sinks.setdefault(sym, []).append(statement)
@@ -336,7 +339,12 @@ class _Emitter:
             self.define(lhs, self.nm.expr(st.expr), ind)
             self.flush([st.symbol], ind)
         elif isinstance(st, Block):
-            if self.chunked and st.linear:
+            plan = blocksolve.plan_for(st) if st.linear else None
+            if plan is not None:  # a large affine block: local tears, static sparse LU (issue 9)
+                later = self.later.get(id(st))
+                live = None if later is None else later | set(self.sinks)
+                blocksolve.emit_c(self, plan, st, ind, _SINGULAR, _NAN_MATRIX, live)
+            elif self.chunked and st.linear:
                 self.flat_linear_block(st, ind)
             else:
                 self.atomic(self.block, st, ind)
@@ -345,10 +353,6 @@ class _Emitter:
             raise SimulationError(f"internal error: unknown program step {st!r}")
 
     def block(self, b: Block, ind: str) -> None:
-        plan = blocksolve.plan_for(b) if b.linear else None
-        if plan is not None:  # a large affine block: local tears, static sparse LU (issue 9)
-            blocksolve.emit_c(self, plan, b, ind, _SINGULAR, _NAN_MATRIX)
-            return
         nm, L = self.nm, self.lines
         n = b.size
         bid = self.block_id[id(b)]
@@ -693,7 +697,8 @@ def _chunk_setting() -> tuple[int | None, int]:
 
 
 #: function-scope locals of chunked functions: program variables and the partials of flat blocks
-_LOCAL = re.compile(r"\b(?:v\d+|b\d+pd\d+)\b")
+#: (``b<block>_<kind><n>[_<k>]``: the locals of the structured solve, blocksolve.emit_c)
+_LOCAL = re.compile(r"\b(?:v\d+|b\d+pd\d+|b\d+_[a-z]+\d+(?:_\d+)?)\b")
 _TEAR_MARK = re.compile(r"@T\d+@")
 _AGAIN = re.compile(r"@T(\d+)@|\bv\d+\b")
 _C_COMMENT = re.compile(r"/\*.*?\*/", re.S)
@@ -710,6 +715,7 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     chunked = threshold is not None and _estimate(steps) > threshold
     nm = _Namer(layout)
     em = _Emitter(system, nm, [], chunked)
+    em.later = _later_reads(steps)
     head, tail = setup(em)
     for st in steps:
         if isinstance(st, BlockSensitivity):
@@ -741,6 +747,32 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     main += [f"    if ((rc_ = bg__{name[3:]}_{i}({args}))) return rc_;" for i in range(len(chunks))]
     main += tail + ["    return BG_OK;", "}"]
     return ["\n".join(main)] + parts, max(em.work, voff + len(slots) + em.tangents)
+
+
+def _reads(st) -> set:
+    """Symbols that program step ``st`` reads (a superset is safe)."""
+    if isinstance(st, Assign):
+        return set(st.expr.free_symbols)
+    if isinstance(st, Block):
+        return blocksolve._reads(st)
+    out = set(st.block.tears) | {a.symbol for a in st.block.inner}  # BlockSensitivity
+    for a in st.explicit:
+        out |= a.expr.free_symbols
+    for row in st.rhs:
+        for v in row.values():
+            out |= sp.sympify(v).free_symbols
+    return out
+
+
+def _later_reads(steps: list) -> dict:
+    """For each step solved by a structured plan (by id): the symbols that the steps after it read."""
+    out: dict = {}
+    acc: set = set()
+    for st in reversed(steps):
+        if isinstance(st, Block) and st.linear and blocksolve.plan_for(st) is not None:
+            out[id(st)] = set(acc)
+        acc |= _reads(st)
+    return out
 
 
 def _split_items(items: list[str], chunk_lines: int) -> tuple[list[list[str]], list[set]]:
@@ -906,7 +938,9 @@ def generate_c(system: EquationSystem, *, model_id: str = "model", jacobian: boo
     nx, nu, ny = len(layout.states), len(layout.inputs), len(layout.outputs)
     # V, the crossing locals of chunked functions, follows the block matrices
     # (chunked functions keep every linear block's matrix in work)
-    voff = _warm_slots(system)[1] + max([2 * b.size * b.size + 5 * b.size for b in system.blocks], default=0)
+    need = [2 * b.size * b.size + 5 * b.size for b in system.blocks]
+    need += [blocksolve.work_need(pl) for pl in (blocksolve.plan_for(b) for b in system.blocks if b.linear) if pl]
+    voff = _warm_slots(system)[1] + max(need, default=0)
     fns, chunks = [], []
     work = _WORK_HEADER
 
