@@ -743,7 +743,7 @@ def _value(term: tuple) -> str:
     return term[1] if term[0] > 0 else f"-{term[1]}"
 
 
-def tangent_code(b, expr, emit, prefix: str) -> list[list[tuple[int, str]]]:
+def tangent_code(b, expr, emit, prefix: str, mark=None) -> list[list[tuple[int, str]]]:
     """Forward-mode tangents of ``b`` (as :func:`bondgraph.codegen.python.emit_tangents`), smaller.
 
     The same sums of the same products in the same order, so the same
@@ -751,7 +751,8 @@ def tangent_code(b, expr, emit, prefix: str) -> list[list[tuple[int, str]]]:
     change), and a tangent that is one signed copy of another (or of a
     partial, or a constant) is that value itself, with no local of its own.
     Locals: ``<prefix>pd<n>`` (partials), ``<prefix>g<i>_<k>`` (tangents).
-    Returns, per residual, the (column, C text) entries of the Newton matrix.
+    ``mark(i)``, when given, is called before the code of inner variable i
+    (and ``mark(-1 - r)`` before that of residual r).  Returns, per residual, the (column, C text) entries of the Newton matrix.
     """
     index = {tv: k for k, tv in enumerate(b.tears)}
     tangent: dict = {}  # (inner variable, tear k) -> (sign, text)
@@ -760,8 +761,11 @@ def tangent_code(b, expr, emit, prefix: str) -> list[list[tuple[int, str]]]:
     def partial_names(parts):
         out = []
         for a, d in parts:
+            text = expr(d) if SHRINK else None
             if d.is_Number:
                 out.append((a, _signed(expr(d))))
+            elif text is not None and (_NAME.fullmatch(text) or text[:1] == "-" and _NAME.fullmatch(text[1:])):
+                out.append((a, (-1, text[1:]) if text[:1] == "-" else (1, text)))  # no copy
             else:
                 counter[0] += 1
                 pn = f"{prefix}pd{counter[0]}"
@@ -781,6 +785,8 @@ def tangent_code(b, expr, emit, prefix: str) -> list[list[tuple[int, str]]]:
         return out
 
     for i, (a, parts) in enumerate(zip(b.inner, b.partials)):
+        if mark is not None:
+            mark(i)
         pn = partial_names(parts)
         for k in _bits(b.masks[a.symbol]):
             ts = terms(pn, k)
@@ -799,7 +805,9 @@ def tangent_code(b, expr, emit, prefix: str) -> list[list[tuple[int, str]]]:
                 emit(lhs, _sum(ts))
                 tangent[(a.symbol, k)] = (1, lhs)
     rows = []
-    for parts, mask in zip(b.res_partials, b.res_masks):
+    for r, (parts, mask) in enumerate(zip(b.res_partials, b.res_masks)):
+        if mark is not None:
+            mark(-1 - r)
         pn = partial_names(parts)
         row = []
         for k in _bits(mask):
@@ -835,7 +843,7 @@ _BLOCK_LOCAL = re.compile(r"\b(?:v\d+|b\d+_[a-z]+\d+(?:_\d+)?)\b")
 _PULL = ("elimination", "fallback", "tears", "inner, again", "inner, tears = 0", "residuals", "tangents")
 
 
-def _schedule(lines: list[str], sections: list) -> list[str]:
+def _schedule(lines: list[str], sections: list, units: dict) -> list[str]:
     """The statements of one structured block, each just before its first reader (depth first).
 
     Statements are pulled part by part in :data:`_PULL` order, each after
@@ -843,7 +851,8 @@ def _schedule(lines: list[str], sections: list) -> list[str]:
     used: in a chunked function, fewer values cross a chunk boundary through
     ``work``.  Only the order of independent statements changes, so no number.
     The fallback item (no name of its own) reads every value stored in
-    ``work``; the tears read after it.
+    ``work``; the tears read after it.  Lines with the same key in ``units``
+    (the tangents of one inner variable) are pulled together, in their order.
     """
     name = []
     index: dict = {}
@@ -865,14 +874,34 @@ def _schedule(lines: list[str], sections: list) -> list[str]:
         elif ": -work[" in rhs:
             d += fallback
         deps.append(d)
-    done = [False] * len(lines)
+    # units: the nodes of the walk
+    unit_of = [units.get(i, ("line", i)) for i in range(len(lines))]
+    members: dict = {}
+    for i, u in enumerate(unit_of):
+        members.setdefault(u, []).append(i)
+    keys = list(members)
+    uid = {u: j for j, u in enumerate(keys)}
+    udeps = []
+    for u in keys:
+        mine = members[u]
+        seen = set()
+        d = []
+        for i in mine:
+            for x in deps[i]:
+                j = uid[unit_of[x]]
+                if j != uid[u] and j not in seen:
+                    seen.add(j)
+                    d.append(j)
+        udeps.append(d)
+    deps = udeps
+    done = [False] * len(keys)
     out = []
     by_part = {part: (a, e) for part, a, e in sections}
     roots = []
     for part in _PULL:
         a, e = by_part.get(part, (0, 0))
-        roots += range(a, e)
-    for root in roots + list(range(len(lines))):
+        roots += (uid[unit_of[i]] for i in range(a, e))
+    for root in roots + list(range(len(keys))):
         if done[root]:
             continue
         done[root] = True
@@ -886,7 +915,48 @@ def _schedule(lines: list[str], sections: list) -> list[str]:
                     break
             else:
                 stack.pop()
-                out.append(lines[node])
+                out.extend(lines[i] for i in members[keys[node]])
+    return out
+
+
+#: in a chunked function, a block local read more than this many lines after it is defined
+#: lives in ``G`` (work) instead: it would likely cross a chunk boundary (a store and loads)
+FAR = int(os.environ.get("BG_FAR", "80"))
+
+
+def _far_to_memory(lines: list[str], exported: set, em) -> list[str]:
+    """``lines`` with the locals read far from their definition (not ``exported``) moved to ``G``."""
+    first: dict = {}
+    last: dict = {}
+    for i, line in enumerate(lines):
+        m = _DEFINES.match(line)
+        rhs = line
+        if m:
+            first[m.group(1)] = i
+            rhs = line[m.end():]
+        for v in _BLOCK_LOCAL.findall(rhs):
+            last[v] = i
+    far = {}
+    for v, i in first.items():
+        if v not in exported and last.get(v, i) - i > FAR:
+            far[v] = f"G[{len(far)}]"
+    if not far:
+        return lines
+    em.tangents = max(em.tangents, len(far))
+
+    def sub(m):
+        return far.get(m.group(0), m.group(0))
+
+    out = []
+    for line in lines:
+        m = _DEFINES.match(line)
+        if m and m.group(1) in far:
+            ind = line[:len(line) - len(line.lstrip())]
+            line = f"{ind}{far[m.group(1)]} = {line[m.end():]}"
+            head, rest = line.split(" = ", 1)
+            out.append(f"{head} = {_BLOCK_LOCAL.sub(sub, rest)}")
+        else:
+            out.append(_BLOCK_LOCAL.sub(sub, line))
     return out
 
 
@@ -993,7 +1063,14 @@ def emit_c(em, plan: Plan, original, ind: str, singular: int, nan: int, live=Non
     tally("residuals", start)
     # 3. tangents and matrix entries
     start = len(L)
-    rows = tangent_code(b, nm.expr, define, P)
+    bundle: dict = {}  # line -> its inner variable: the tangents of one variable stay together
+    cur_unit = [None]
+
+    def tdefine(lhs: str, rhs: str) -> None:
+        bundle[len(L)] = cur_unit[0]
+        define(lhs, rhs)
+
+    rows = tangent_code(b, nm.expr, tdefine, P, lambda i: cur_unit.__setitem__(0, i))
     tally("tangents", start)
     start = len(L)
     stored: list = []  # (position in the dense matrix, value name) in E order
@@ -1071,4 +1148,8 @@ def emit_c(em, plan: Plan, original, ind: str, singular: int, nan: int, live=Non
         if old in second:
             define(second[old], _AGAIN.sub(again, text))
     tally("inner, again", start)
-    em.lines.extend(_schedule(L, sections))
+    lines = _schedule(L, sections, bundle)
+    if em.chunked:
+        exported = {nm.names[s] for s in later if s in nm.names and (s in pos or s in tear_set)}
+        lines = _far_to_memory(lines, exported, em)
+    em.lines.extend(lines)
