@@ -919,47 +919,6 @@ def _schedule(lines: list[str], sections: list, units: dict) -> list[str]:
     return out
 
 
-#: in a chunked function, a block local read more than this many lines after it is defined
-#: lives in ``G`` (work) instead: it would likely cross a chunk boundary (a store and loads)
-FAR = int(os.environ.get("BG_FAR", "80"))
-
-
-def _far_to_memory(lines: list[str], exported: set, em) -> list[str]:
-    """``lines`` with the locals read far from their definition (not ``exported``) moved to ``G``."""
-    first: dict = {}
-    last: dict = {}
-    for i, line in enumerate(lines):
-        m = _DEFINES.match(line)
-        rhs = line
-        if m:
-            first[m.group(1)] = i
-            rhs = line[m.end():]
-        for v in _BLOCK_LOCAL.findall(rhs):
-            last[v] = i
-    far = {}
-    for v, i in first.items():
-        if v not in exported and last.get(v, i) - i > FAR:
-            far[v] = f"G[{len(far)}]"
-    if not far:
-        return lines
-    em.tangents = max(em.tangents, len(far))
-
-    def sub(m):
-        return far.get(m.group(0), m.group(0))
-
-    out = []
-    for line in lines:
-        m = _DEFINES.match(line)
-        if m and m.group(1) in far:
-            ind = line[:len(line) - len(line.lstrip())]
-            line = f"{ind}{far[m.group(1)]} = {line[m.end():]}"
-            head, rest = line.split(" = ", 1)
-            out.append(f"{head} = {_BLOCK_LOCAL.sub(sub, rest)}")
-        else:
-            out.append(_BLOCK_LOCAL.sub(sub, line))
-    return out
-
-
 def emit_c(em, plan: Plan, original, ind: str, singular: int, nan: int, live=None) -> None:
     """The C backend's code of a linear block solved by ``plan``, as single statements.
 
@@ -1148,8 +1107,4 @@ def emit_c(em, plan: Plan, original, ind: str, singular: int, nan: int, live=Non
         if old in second:
             define(second[old], _AGAIN.sub(again, text))
     tally("inner, again", start)
-    lines = _schedule(L, sections, bundle)
-    if em.chunked:
-        exported = {nm.names[s] for s in later if s in nm.names and (s in pos or s in tear_set)}
-        lines = _far_to_memory(lines, exported, em)
-    em.lines.extend(lines)
+    em.lines.extend(_schedule(L, sections, bundle))

@@ -728,7 +728,9 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     if not chunked:
         body = [f"int {name}{sig}", "{", prologue] + head + em.lines + tail + ["    return BG_OK;", "}"]
         return ["\n".join(body)], em.work
-    chunks, used = _split_items(em.lines, chunk_lines)
+    items, far = _far_to_memory(em.lines, em.tangents)
+    em.tangents += far
+    chunks, used = _split_items(items, chunk_lines)
     slots, loads, stores = _crossing(chunks, used)
     csig = sig
     args = ", ".join(("t", "x", "u", "p") + outs + ("work",))
@@ -773,6 +775,53 @@ def _later_reads(steps: list) -> dict:
             out[id(st)] = set(acc)
         acc |= _reads(st)
     return out
+
+
+#: in a chunked function, a local read more than this many items after its definition lives in
+#: ``G`` (work) instead: it would likely cross a chunk boundary (a store to V and loads from it)
+FAR_ITEMS = 80
+_CONST_DEF = re.compile(r"\s*const double (\w+) = ")
+
+
+def _far_to_memory(items: list[str], base: int) -> tuple[list[str], int]:
+    """``items`` with the function-scope locals read far from their definition moved to ``G[base..]``.
+
+    Only ``const double`` locals defined by a one-line item qualify (each is
+    written once, there); every mention elsewhere is a read.  Returns the
+    items and the number of ``G`` slots used.
+    """
+    first: dict = {}
+    last: dict = {}
+    for i, item in enumerate(items):
+        m = _CONST_DEF.match(item) if "\n" not in item else None
+        rest = item
+        if m:
+            first.setdefault(m.group(1), i)
+            rest = item[m.end():]
+        for v in _LOCAL.findall(_C_COMMENT.sub("", rest) if "/*" in rest else rest):
+            last[v] = i
+    far: dict = {}
+    for v, i in first.items():
+        if last.get(v, i) - i > FAR_ITEMS:
+            far[v] = f"G[{base + len(far)}]"
+    if not far:
+        return items, 0
+
+    def sub(m):
+        return far.get(m.group(0), m.group(0))
+
+    out = []
+    for item in items:
+        m = _CONST_DEF.match(item) if "\n" not in item else None
+        if m and m.group(1) in far:
+            ind = item[:len(item) - len(item.lstrip())]
+            out.append(f"{ind}{far[m.group(1)]} = {_LOCAL.sub(sub, item[m.end():])}")
+        elif "/*" in item:  # names in comments stay
+            parts = re.split(r"(/\*.*?\*/)", item, flags=re.S)
+            out.append("".join(p if p.startswith("/*") else _LOCAL.sub(sub, p) for p in parts))
+        else:
+            out.append(_LOCAL.sub(sub, item))
+    return out, len(far)
 
 
 def _split_items(items: list[str], chunk_lines: int) -> tuple[list[list[str]], list[set]]:
