@@ -62,6 +62,10 @@ MIN_TEARS = 3
 CLUSTER_SIZES = (1, 2, 4, 6)
 #: the structured form is used when its estimated cost is below GAIN x the dense one
 GAIN = 0.95
+#: in a chunked C function the dense form is a compact loop over the tangents (``flat_linear_block``):
+#: there the structured one must be below CHUNKED_GAIN x its estimated cost (chain N = 16: 0.88,
+#: 13.6 us against 11.8 dense; N = 32: 0.41, 29.8 against 44.5)
+CHUNKED_GAIN = 0.75
 #: a multiplier above this (or not finite) sends the block to the dense fallback
 MAX_MULTIPLIER = 1e12
 #: the smaller structured C code (no +-1 products, no copies, no dead second pass); False: the
@@ -534,6 +538,14 @@ def plan_for(b) -> Plan | None:
         if paused:
             gc.enable()
     return b._plan
+
+
+def chunked_plan(b) -> Plan | None:
+    """:func:`plan_for` for a block of a chunked C function (see :data:`CHUNKED_GAIN`)."""
+    plan = plan_for(b)
+    if plan is not None and MODE != "structured" and not plan.cost < CHUNKED_GAIN * plan.dense_cost:
+        return None
+    return plan
 
 
 def _plan(b) -> Plan | None:

@@ -339,7 +339,9 @@ class _Emitter:
             self.define(lhs, self.nm.expr(st.expr), ind)
             self.flush([st.symbol], ind)
         elif isinstance(st, Block):
-            plan = blocksolve.plan_for(st) if st.linear else None
+            plan = None
+            if st.linear:
+                plan = blocksolve.chunked_plan(st) if self.chunked else blocksolve.plan_for(st)
             if plan is not None:  # a large affine block: local tears, static sparse LU (issue 9)
                 later = self.later.get(id(st))
                 live = None if later is None else later | set(self.sinks)
