@@ -730,7 +730,7 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     if not chunked:
         body = [f"int {name}{sig}", "{", prologue] + head + em.lines + tail + ["    return BG_OK;", "}"]
         return ["\n".join(body)], em.work
-    items, far = _far_to_memory(em.lines, em.tangents)
+    items, far = _far_to_memory(em.lines, em.tangents, chunk_lines)
     em.tangents += far
     chunks, used = _split_items(items, chunk_lines)
     slots, loads, stores = _crossing(chunks, used)
@@ -779,13 +779,15 @@ def _later_reads(steps: list) -> dict:
     return out
 
 
-#: in a chunked function, a local read more than this many items after its definition lives in
-#: ``G`` (work) instead: it would likely cross a chunk boundary (a store to V and loads from it)
-FAR_ITEMS = 80
+#: in a chunked function, a local read more than FAR_CHUNKS chunk lengths after its definition
+#: lives in ``G`` (work) instead: it would cross chunk boundaries (a store to V and loads from it).
+#: Chain N = 64 (structured solve): 0.2 chunk: 59.7 k lines, RHS 86-89 us (half the statements
+#: in G); 0.6: 71.8 k, 67 us; 1: 76.0 k, 60-65 us; 3: 86.6 k, 78 us (under load, noisy)
+FAR_CHUNKS = 1.0
 _CONST_DEF = re.compile(r"\s*const double (\w+) = ")
 
 
-def _far_to_memory(items: list[str], base: int) -> tuple[list[str], int]:
+def _far_to_memory(items: list[str], base: int, chunk_lines: int) -> tuple[list[str], int]:
     """``items`` with the function-scope locals read far from their definition moved to ``G[base..]``.
 
     Only ``const double`` locals defined by a one-line item qualify (each is
@@ -804,7 +806,7 @@ def _far_to_memory(items: list[str], base: int) -> tuple[list[str], int]:
             last[v] = i
     far: dict = {}
     for v, i in first.items():
-        if last.get(v, i) - i > FAR_ITEMS:
+        if last.get(v, i) - i > FAR_CHUNKS * chunk_lines:
             far[v] = f"G[{base + len(far)}]"
     if not far:
         return items, 0
