@@ -37,6 +37,10 @@ environment variable ``BONDGRAPH_BLOCK_SOLVE``: ``auto``, ``dense``,
 ``structured``) overrides the choice.  It serves the derivative, output and
 variable programs; the implicit form (``mass_matrix``) and the symbolic
 Jacobian keep the default tears.
+
+In C (:func:`emit_c`) the solve is written as single statements at function
+scope, so that a chunked function (``c._function``) may be cut anywhere in it;
+there it is used only below :data:`CHUNKED_GAIN` of the dense cost.
 """
 from __future__ import annotations
 

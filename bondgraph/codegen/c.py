@@ -256,7 +256,8 @@ class _Emitter:
         self.nm = nm
         # chunked: every entry of `lines` is one item that a chunk boundary
         # may follow (a statement, or a whole braced block); linear blocks are
-        # written flat, as single assignments at function scope
+        # written flat, as single assignments at function scope (the dense
+        # form, flat_linear_block, or the structured one, blocksolve.emit_c)
         self.lines = lines
         self.chunked = chunked
         self.block_id = {id(b): i + 1 for i, b in enumerate(system.blocks)}
