@@ -256,7 +256,8 @@ class _Emitter:
         self.nm = nm
         # chunked: every entry of `lines` is one item that a chunk boundary
         # may follow (a statement, or a whole braced block); linear blocks are
-        # written flat, as single assignments at function scope
+        # written flat, as single assignments at function scope (the dense
+        # form, flat_linear_block, or the structured one, blocksolve.emit_c)
         self.lines = lines
         self.chunked = chunked
         self.block_id = {id(b): i + 1 for i, b in enumerate(system.blocks)}
@@ -266,6 +267,9 @@ class _Emitter:
         # right away, so no value stays live to the end of a huge function
         self.sinks: dict = {}
         self.tangents = 0  # doubles of G (flat linear blocks' tangents), after V in work
+        # symbols read after each step (by id of the step), for the structured solve's second pass
+        self.later: dict = {}
+        self.block_stats: dict = {}  # lines per part of the structured solves (benchmarks)
 
     def sink(self, sym, statement: str) -> None:
         self.sinks.setdefault(sym, []).append(statement)
@@ -336,7 +340,14 @@ class _Emitter:
             self.define(lhs, self.nm.expr(st.expr), ind)
             self.flush([st.symbol], ind)
         elif isinstance(st, Block):
-            if self.chunked and st.linear:
+            plan = None
+            if st.linear:
+                plan = blocksolve.chunked_plan(st) if self.chunked else blocksolve.plan_for(st)
+            if plan is not None:  # a large affine block: local tears, static sparse LU (issue 9)
+                later = self.later.get(id(st))
+                live = None if later is None else later | set(self.sinks)
+                blocksolve.emit_c(self, plan, st, ind, _SINGULAR, _NAN_MATRIX, live)
+            elif self.chunked and st.linear:
                 self.flat_linear_block(st, ind)
             else:
                 self.atomic(self.block, st, ind)
@@ -345,10 +356,6 @@ class _Emitter:
             raise SimulationError(f"internal error: unknown program step {st!r}")
 
     def block(self, b: Block, ind: str) -> None:
-        plan = blocksolve.plan_for(b) if b.linear else None
-        if plan is not None:  # a large affine block: local tears, static sparse LU (issue 9)
-            blocksolve.emit_c(self, plan, b, ind, _SINGULAR, _NAN_MATRIX)
-            return
         nm, L = self.nm, self.lines
         n = b.size
         bid = self.block_id[id(b)]
@@ -693,7 +700,8 @@ def _chunk_setting() -> tuple[int | None, int]:
 
 
 #: function-scope locals of chunked functions: program variables and the partials of flat blocks
-_LOCAL = re.compile(r"\b(?:v\d+|b\d+pd\d+)\b")
+#: (``b<block>_<kind><n>[_<k>]``: the locals of the structured solve, blocksolve.emit_c)
+_LOCAL = re.compile(r"\b(?:v\d+|b\d+pd\d+|b\d+_[a-z]+\d+(?:_\d+)?)\b")
 _TEAR_MARK = re.compile(r"@T\d+@")
 _AGAIN = re.compile(r"@T(\d+)@|\bv\d+\b")
 _C_COMMENT = re.compile(r"/\*.*?\*/", re.S)
@@ -710,6 +718,7 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     chunked = threshold is not None and _estimate(steps) > threshold
     nm = _Namer(layout)
     em = _Emitter(system, nm, [], chunked)
+    em.later = _later_reads(steps)
     head, tail = setup(em)
     for st in steps:
         if isinstance(st, BlockSensitivity):
@@ -722,7 +731,9 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     if not chunked:
         body = [f"int {name}{sig}", "{", prologue] + head + em.lines + tail + ["    return BG_OK;", "}"]
         return ["\n".join(body)], em.work
-    chunks, used = _split_items(em.lines, chunk_lines)
+    items, far = _far_to_memory(em.lines, em.tangents, chunk_lines)
+    em.tangents += far
+    chunks, used = _split_items(items, chunk_lines)
     slots, loads, stores = _crossing(chunks, used)
     csig = sig
     args = ", ".join(("t", "x", "u", "p") + outs + ("work",))
@@ -741,6 +752,81 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     main += [f"    if ((rc_ = bg__{name[3:]}_{i}({args}))) return rc_;" for i in range(len(chunks))]
     main += tail + ["    return BG_OK;", "}"]
     return ["\n".join(main)] + parts, max(em.work, voff + len(slots) + em.tangents)
+
+
+def _reads(st) -> set:
+    """Symbols that program step ``st`` reads (a superset is safe)."""
+    if isinstance(st, Assign):
+        return set(st.expr.free_symbols)
+    if isinstance(st, Block):
+        return blocksolve._reads(st)
+    out = set(st.block.tears) | {a.symbol for a in st.block.inner}  # BlockSensitivity
+    for a in st.explicit:
+        out |= a.expr.free_symbols
+    for row in st.rhs:
+        for v in row.values():
+            out |= sp.sympify(v).free_symbols
+    return out
+
+
+def _later_reads(steps: list) -> dict:
+    """For each step solved by a structured plan (by id): the symbols that the steps after it read."""
+    out: dict = {}
+    acc: set = set()
+    for st in reversed(steps):
+        if isinstance(st, Block) and st.linear and blocksolve.plan_for(st) is not None:
+            out[id(st)] = set(acc)
+        acc |= _reads(st)
+    return out
+
+
+#: in a chunked function, a local read more than FAR_CHUNKS chunk lengths after its definition
+#: lives in ``G`` (work) instead: it would cross chunk boundaries (a store to V and loads from it).
+#: Chain N = 64 (structured solve): 0.2 chunk: 59.7 k lines, RHS 86-89 us (half the statements
+#: in G); 0.6: 71.8 k, 67 us; 1: 76.0 k, 60-65 us; 3: 86.6 k, 78 us (under load, noisy)
+FAR_CHUNKS = 1.0
+_CONST_DEF = re.compile(r"\s*const double (\w+) = ")
+
+
+def _far_to_memory(items: list[str], base: int, chunk_lines: int) -> tuple[list[str], int]:
+    """``items`` with the function-scope locals read far from their definition moved to ``G[base..]``.
+
+    Only ``const double`` locals defined by a one-line item qualify (each is
+    written once, there); every mention elsewhere is a read.  Returns the
+    items and the number of ``G`` slots used.
+    """
+    first: dict = {}
+    last: dict = {}
+    for i, item in enumerate(items):
+        m = _CONST_DEF.match(item) if "\n" not in item else None
+        rest = item
+        if m:
+            first.setdefault(m.group(1), i)
+            rest = item[m.end():]
+        for v in _LOCAL.findall(_C_COMMENT.sub("", rest) if "/*" in rest else rest):
+            last[v] = i
+    far: dict = {}
+    for v, i in first.items():
+        if last.get(v, i) - i > FAR_CHUNKS * chunk_lines:
+            far[v] = f"G[{base + len(far)}]"
+    if not far:
+        return items, 0
+
+    def sub(m):
+        return far.get(m.group(0), m.group(0))
+
+    out = []
+    for item in items:
+        m = _CONST_DEF.match(item) if "\n" not in item else None
+        if m and m.group(1) in far:
+            ind = item[:len(item) - len(item.lstrip())]
+            out.append(f"{ind}{far[m.group(1)]} = {_LOCAL.sub(sub, item[m.end():])}")
+        elif "/*" in item:  # names in comments stay
+            parts = re.split(r"(/\*.*?\*/)", item, flags=re.S)
+            out.append("".join(p if p.startswith("/*") else _LOCAL.sub(sub, p) for p in parts))
+        else:
+            out.append(_LOCAL.sub(sub, item))
+    return out, len(far)
 
 
 def _split_items(items: list[str], chunk_lines: int) -> tuple[list[list[str]], list[set]]:
@@ -906,7 +992,9 @@ def generate_c(system: EquationSystem, *, model_id: str = "model", jacobian: boo
     nx, nu, ny = len(layout.states), len(layout.inputs), len(layout.outputs)
     # V, the crossing locals of chunked functions, follows the block matrices
     # (chunked functions keep every linear block's matrix in work)
-    voff = _warm_slots(system)[1] + max([2 * b.size * b.size + 5 * b.size for b in system.blocks], default=0)
+    need = [2 * b.size * b.size + 5 * b.size for b in system.blocks]
+    need += [blocksolve.work_need(pl) for pl in (blocksolve.plan_for(b) for b in system.blocks if b.linear) if pl]
+    voff = _warm_slots(system)[1] + max(need, default=0)
     fns, chunks = [], []
     work = _WORK_HEADER
 
