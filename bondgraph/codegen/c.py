@@ -119,9 +119,23 @@ class CompilerUnavailable(SimulationError):
 
 # ================================================================== printing
 class _CPrinter(C99CodePrinter):
+    """sympy's C99 printer with our names, powers, integers and helpers.
+
+    ``order="none"``: the terms of a sum and the factors of a product are
+    printed in the order sympy stores them (its canonical, process-independent
+    order) instead of being sorted again for every expression, which took
+    about a quarter of ``generate_c`` (see :func:`_Namer.expr`).
+    """
+
     def __init__(self, names: dict):
-        super().__init__({"strict": True})
+        super().__init__({"strict": True, "order": "none"})
         self.names = names
+
+    # sympy rebuilds every expression to drop ``re()`` around UnevaluatedExpr
+    # (``expr.replace``: an eighth of the printing time); our expressions
+    # hold no ``re()`` unless the model writes one
+    def _handle_UnevaluatedExpr(self, expr):  # noqa: N802 (sympy API)
+        return super()._handle_UnevaluatedExpr(expr) if expr.has(sp.re) else expr
 
     def _print_Symbol(self, expr):  # noqa: N802 (sympy API)
         try:
@@ -140,6 +154,11 @@ class _CPrinter(C99CodePrinter):
         if e == -1:
             return f"(1.0/{self.parenthesize(b, PRECEDENCE['Pow'])})"
         return f"({super()._print_Pow(expr)})"
+
+    # the double nearest to the Float, in the fewest digits that give it back
+    # (sympy writes 17 digits through evalf: a tenth of the printing time)
+    def _print_Float(self, expr):  # noqa: N802
+        return _c_double(float(expr))
 
     def _print_Integer(self, expr):  # noqa: N802
         # as a double: int/int would truncate, and a long literal would overflow
