@@ -68,11 +68,13 @@ from .python import emit_tangents
 from .jacobian import BlockSensitivity, jacobian_program, ordered_jacobian
 from .layout import Layout
 
-__all__ = ["CC", "CompilerUnavailable", "CModel", "generate_c", "compile_c_model", "compiler_command"]
+__all__ = ["CC", "CompilerUnavailable", "CModel", "generate_c", "compile_c_model", "compiler_command",
+           "optimisation_flags"]
 
 #: The C compiler used when ``$BONDGRAPH_CC`` is not set.
 CC = "gcc"
-#: Programs with more steps than this are compiled with ``-O1``: ``-O2`` time
+#: Programs with more steps than this are compiled with ``-O1`` and
+#: :data:`FAST_BUILD_FLAGS` (see :func:`optimisation_flags`): ``-O2`` time
 #: grows faster than linearly on huge straight-line functions (1000-section
 #: RC ladder, 9000 steps: about 4 s at -O1, 7 s at -O2; 3000 sections: 23 s
 #: against 41-58 s).
@@ -95,8 +97,6 @@ STACK_BLOCK = 32
 CHUNK_STEPS: int | None = 12000
 CHUNK_LINES = 400
 UNIT_LINES = 8000
-#: Split sources up to this many lines are compiled with -O2 (see :func:`compiler_command`).
-SPLIT_O2_LINES = 30000
 
 # reason codes written to work[1]
 _SINGULAR, _NAN_MATRIX, _NO_CONVERGENCE, _NAN_DERIVATIVE, _NAN_JACOBIAN, _NL_FAILED = 1, 2, 3, 4, 5, 6
@@ -1047,24 +1047,56 @@ def _cache_dir() -> Path:
     return cache.private_temp_dir()
 
 
+#: Added to ``-O1`` for big programs (see :func:`optimisation_flags`).  On the
+#: generated code, conditional constant propagation and the dominator
+#: optimisations cost a quarter of gcc's -O1 time and gain nothing measurable
+#: (their folds are made again by FRE and forward propagation); strict
+#: aliasing (part of -O2; the generated code has no type punning) makes the
+#: alias queries cheaper; loop vectorisation (part of -O2) turns the
+#: element-wise loops of the tangent code, ``G[a + q_] = c*G[b + q_] + ...``,
+#: into vector operations: the right-hand side of the chain N = 64 is then as
+#: fast as at -O2.  None of them changes a result (no reassociation, no
+#: contraction: the libraries give the same bits as -O2).
+FAST_BUILD_FLAGS = ("-fno-tree-ccp", "-fno-tree-dominator-opts", "-fstrict-aliasing", "-ftree-loop-vectorize")
+
+
+def optimisation_flags(n_statements: int = 0, split_lines: int | None = None) -> list[str]:
+    """The optimisation flags for a program of ``n_statements`` (split: ``split_lines`` lines in all).
+
+    * Small unsplit programs (up to :data:`BIG_PROGRAM` statements): ``-O2``.
+    * Everything bigger, split or not: ``-O1`` and :data:`FAST_BUILD_FLAGS`.
+
+    Measured with ``tests/benchmarks/bench_gcc.py`` (gcc 12.2, 2-core
+    machine under load, the units compiled one after another, RHS: bare call
+    of ``bg_derivatives``; docs/benchmarks.md, "gcc time (issue 9)"):
+
+    ================================  ==========  =========  ==============
+    model, flags                      gcc CPU     RHS        before
+    ================================  ==========  =========  ==============
+    mobile_manipulator.bg 23.6 k l.   3.7 s       10.6 us    -O2: 6.7 s, 11.1 us
+    chain N = 64, 46.7 k lines        9.9 s       243 us     -O1: 10.2 s, 420 us
+    ================================  ==========  =========  ==============
+
+    (-O2 on the chain: 18.8 s, 231 us.)  Other builds of the generated C
+    (the FMU export) can call this function to use the same flags.
+    """
+    if split_lines is None and n_statements <= BIG_PROGRAM:
+        return ["-O2"]
+    return ["-O1", *FAST_BUILD_FLAGS]
+
+
 def compiler_command(n_statements: int = 0, split_lines: int | None = None) -> list[str]:
     """The compiler and its flags (without file names).
 
     ``split_lines``: the source is split into translation units of bounded
-    functions (this many lines in all); gcc's time is then linear in the size
-    and ``-O2`` is used up to :data:`SPLIT_O2_LINES` lines (chain N = 32:
-    -O2 doubles gcc's CPU time, 7.5 -> 15.6 s, and makes the right-hand side
-    1.5x faster, 72 -> 46 us), ``-O1`` above.
+    functions (this many lines in all), whose compile time is linear in the
+    size.  The optimisation flags are those of :func:`optimisation_flags`.
     """
     cc = os.environ.get("BONDGRAPH_CC") or CC
-    if split_lines is not None:
-        opt = "-O1" if split_lines > SPLIT_O2_LINES else "-O2"
-    else:
-        opt = "-O1" if n_statements > BIG_PROGRAM else "-O2"
     # an undeclared function (the integer abs() sympy once printed for a
     # double) is an error, never a silent implicit declaration
-    return [cc, "-shared", "-fPIC", opt, "-std=c99", "-Werror=implicit-function-declaration",
-            f"-I{codegen_dir()}"]
+    return [cc, "-shared", "-fPIC", *optimisation_flags(n_statements, split_lines), "-std=c99",
+            "-Werror=implicit-function-declaration", f"-I{codegen_dir()}"]
 
 
 #: A program that uses what generated code uses (the two headers and libm):
