@@ -1060,11 +1060,28 @@ def _cache_dir() -> Path:
 FAST_BUILD_FLAGS = ("-fno-tree-ccp", "-fno-tree-dominator-opts", "-fstrict-aliasing", "-ftree-loop-vectorize")
 
 
-def optimisation_flags(n_statements: int = 0, split_lines: int | None = None) -> list[str]:
+_GNU: dict[str, bool] = {}
+
+
+def _is_gcc(cc: str) -> bool:
+    """Whether ``cc`` is gcc itself (not clang or another compiler that defines ``__GNUC__``); cached."""
+    if cc not in _GNU:
+        try:
+            out = subprocess.run([cc, "-dM", "-E", "-x", "c", os.devnull], capture_output=True, text=True,
+                                 timeout=60).stdout
+        except (OSError, subprocess.SubprocessError):
+            out = ""
+        _GNU[cc] = "__GNUC__" in out and not any(m in out for m in ("__clang__", "__INTEL_COMPILER", "__TINYC__"))
+    return _GNU[cc]
+
+
+def optimisation_flags(n_statements: int = 0, split_lines: int | None = None, cc: str | None = None) -> list[str]:
     """The optimisation flags for a program of ``n_statements`` (split: ``split_lines`` lines in all).
 
     * Small unsplit programs (up to :data:`BIG_PROGRAM` statements): ``-O2``.
-    * Everything bigger, split or not: ``-O1`` and :data:`FAST_BUILD_FLAGS`.
+    * Everything bigger, split or not: ``-O1`` and :data:`FAST_BUILD_FLAGS`
+      (the latter only when the compiler ``cc``, by default ``$BONDGRAPH_CC``
+      or :data:`CC`, is gcc: they are gcc's pass names).
 
     Measured with ``tests/benchmarks/bench_gcc.py`` (gcc 12.2, 2-core
     machine under load, the units compiled one after another, RHS: bare call
@@ -1082,7 +1099,8 @@ def optimisation_flags(n_statements: int = 0, split_lines: int | None = None) ->
     """
     if split_lines is None and n_statements <= BIG_PROGRAM:
         return ["-O2"]
-    return ["-O1", *FAST_BUILD_FLAGS]
+    cc = cc or os.environ.get("BONDGRAPH_CC") or CC
+    return ["-O1", *FAST_BUILD_FLAGS] if _is_gcc(cc) else ["-O1"]
 
 
 def compiler_command(n_statements: int = 0, split_lines: int | None = None) -> list[str]:
@@ -1095,7 +1113,7 @@ def compiler_command(n_statements: int = 0, split_lines: int | None = None) -> l
     cc = os.environ.get("BONDGRAPH_CC") or CC
     # an undeclared function (the integer abs() sympy once printed for a
     # double) is an error, never a silent implicit declaration
-    return [cc, "-shared", "-fPIC", *optimisation_flags(n_statements, split_lines), "-std=c99",
+    return [cc, "-shared", "-fPIC", *optimisation_flags(n_statements, split_lines, cc), "-std=c99",
             "-Werror=implicit-function-declaration", f"-I{codegen_dir()}"]
 
 
