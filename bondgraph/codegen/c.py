@@ -95,11 +95,13 @@ STACK_BLOCK = 32
 #: split at -O2; robots/hand.bg, 10.8 k, 2.3 s against 8.1 s), bigger ones
 #: split (chain N = 16, 19.4 k: 9.1 s unsplit, 7.3 s split at -O2).
 CHUNK_STEPS: int | None = 12000
-#: Measured again with the flags of :func:`optimisation_flags` (bench_gcc.py,
-#: robots/mobile_manipulator.bg, gcc CPU over all units): chunks of 100, 200,
-#: 400, 800, 1600 lines: 3.2, 3.1, 3.5, 3.8, 4.0 s at the same RHS; units of
-#: 1000 to 16000 lines: no effect beyond the run-to-run spread (4.0-6.5 s
-#: either way round), so the unit size only sets the parallelism.
+#: Measured again (bench_gcc.py, robots/mobile_manipulator.bg, gcc CPU over
+#: all units): chunks of 100, 200, 400, 800, 1600 lines at -O1 -fno-tree-ccp
+#: -fno-tree-dominator-opts -fstrict-aliasing: 3.2, 3.1, 3.5, 3.8, 4.0 s at
+#: the same RHS (differences near the run-to-run spread); units of 1000 to
+#: 16000 lines with the flags of :func:`optimisation_flags`: no effect beyond
+#: the spread (4.0-6.5 s either way round), so the unit size only sets the
+#: parallelism.
 CHUNK_LINES = 400
 UNIT_LINES = 8000
 
