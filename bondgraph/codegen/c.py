@@ -68,11 +68,13 @@ from .python import emit_tangents
 from .jacobian import BlockSensitivity, jacobian_program, ordered_jacobian
 from .layout import Layout
 
-__all__ = ["CC", "CompilerUnavailable", "CModel", "generate_c", "compile_c_model", "compiler_command"]
+__all__ = ["CC", "CompilerUnavailable", "CModel", "generate_c", "compile_c_model", "compiler_command",
+           "optimisation_flags"]
 
 #: The C compiler used when ``$BONDGRAPH_CC`` is not set.
 CC = "gcc"
-#: Programs with more steps than this are compiled with ``-O1``: ``-O2`` time
+#: Programs with more steps than this are compiled with ``-O1`` and
+#: :data:`FAST_BUILD_FLAGS` (see :func:`optimisation_flags`): ``-O2`` time
 #: grows faster than linearly on huge straight-line functions (1000-section
 #: RC ladder, 9000 steps: about 4 s at -O1, 7 s at -O2; 3000 sections: 23 s
 #: against 41-58 s).
@@ -93,10 +95,15 @@ STACK_BLOCK = 32
 #: split at -O2; robots/hand.bg, 10.8 k, 2.3 s against 8.1 s), bigger ones
 #: split (chain N = 16, 19.4 k: 9.1 s unsplit, 7.3 s split at -O2).
 CHUNK_STEPS: int | None = 12000
+#: Measured again (bench_gcc.py, robots/mobile_manipulator.bg, gcc CPU over
+#: all units): chunks of 100, 200, 400, 800, 1600 lines at -O1 -fno-tree-ccp
+#: -fno-tree-dominator-opts -fstrict-aliasing: 3.2, 3.1, 3.5, 3.8, 4.0 s at
+#: the same RHS (differences near the run-to-run spread); units of 1000 to
+#: 16000 lines with the flags of :func:`optimisation_flags`: no effect beyond
+#: the spread (4.0-6.5 s either way round), so the unit size only sets the
+#: parallelism.
 CHUNK_LINES = 400
 UNIT_LINES = 8000
-#: Split sources up to this many lines are compiled with -O2 (see :func:`compiler_command`).
-SPLIT_O2_LINES = 30000
 
 # reason codes written to work[1]
 _SINGULAR, _NAN_MATRIX, _NO_CONVERGENCE, _NAN_DERIVATIVE, _NAN_JACOBIAN, _NL_FAILED = 1, 2, 3, 4, 5, 6
@@ -119,9 +126,23 @@ class CompilerUnavailable(SimulationError):
 
 # ================================================================== printing
 class _CPrinter(C99CodePrinter):
+    """sympy's C99 printer with our names, powers, integers and helpers.
+
+    ``order="none"``: the terms of a sum and the factors of a product are
+    printed in the order sympy stores them (its canonical, process-independent
+    order) instead of being sorted again for every expression, which took
+    about a quarter of ``generate_c`` (see :func:`_Namer.expr`).
+    """
+
     def __init__(self, names: dict):
-        super().__init__({"strict": True})
+        super().__init__({"strict": True, "order": "none"})
         self.names = names
+
+    # sympy rebuilds every expression to drop ``re()`` around UnevaluatedExpr
+    # (``expr.replace``: an eighth of the printing time); our expressions
+    # hold no ``re()`` unless the model writes one
+    def _handle_UnevaluatedExpr(self, expr):  # noqa: N802 (sympy API)
+        return super()._handle_UnevaluatedExpr(expr) if expr.has(sp.re) else expr
 
     def _print_Symbol(self, expr):  # noqa: N802 (sympy API)
         try:
@@ -140,6 +161,11 @@ class _CPrinter(C99CodePrinter):
         if e == -1:
             return f"(1.0/{self.parenthesize(b, PRECEDENCE['Pow'])})"
         return f"({super()._print_Pow(expr)})"
+
+    # the double nearest to the Float, in the fewest digits that give it back
+    # (sympy writes 17 digits through evalf: a tenth of the printing time)
+    def _print_Float(self, expr):  # noqa: N802
+        return _c_double(float(expr))
 
     def _print_Integer(self, expr):  # noqa: N802
         # as a double: int/int would truncate, and a long literal would overflow
@@ -1116,24 +1142,74 @@ def _cache_dir() -> Path:
     return cache.private_temp_dir()
 
 
+#: Added to ``-O1`` for big programs (see :func:`optimisation_flags`).  On the
+#: generated code, conditional constant propagation and the dominator
+#: optimisations cost a quarter of gcc's -O1 time and gain nothing measurable
+#: (their folds are made again by FRE and forward propagation); strict
+#: aliasing (part of -O2; the generated code has no type punning) makes the
+#: alias queries cheaper; loop vectorisation (part of -O2) turns the
+#: element-wise loops of the tangent code, ``G[a + q_] = c*G[b + q_] + ...``,
+#: into vector operations: the right-hand side of the chain N = 64 is then as
+#: fast as at -O2.  None of them changes a result (no reassociation, no
+#: contraction: the libraries give the same bits as -O2).
+FAST_BUILD_FLAGS = ("-fno-tree-ccp", "-fno-tree-dominator-opts", "-fstrict-aliasing", "-ftree-loop-vectorize")
+
+
+_GNU: dict[str, bool] = {}
+
+
+def _is_gcc(cc: str) -> bool:
+    """Whether ``cc`` is gcc itself (not clang or another compiler that defines ``__GNUC__``); cached."""
+    if cc not in _GNU:
+        try:
+            out = subprocess.run([cc, "-dM", "-E", "-x", "c", os.devnull], capture_output=True, text=True,
+                                 timeout=60).stdout
+        except (OSError, subprocess.SubprocessError):
+            out = ""
+        _GNU[cc] = "__GNUC__" in out and not any(m in out for m in ("__clang__", "__INTEL_COMPILER", "__TINYC__"))
+    return _GNU[cc]
+
+
+def optimisation_flags(n_statements: int = 0, split_lines: int | None = None, cc: str | None = None) -> list[str]:
+    """The optimisation flags for a program of ``n_statements`` (split: ``split_lines`` lines in all).
+
+    * Small unsplit programs (up to :data:`BIG_PROGRAM` statements): ``-O2``.
+    * Everything bigger, split or not: ``-O1`` and :data:`FAST_BUILD_FLAGS`
+      (the latter only when the compiler ``cc``, by default ``$BONDGRAPH_CC``
+      or :data:`CC`, is gcc: they are gcc's pass names).
+
+    Measured with ``tests/benchmarks/bench_gcc.py`` (gcc 12.2, 2-core
+    machine under load, the units compiled one after another, RHS: bare call
+    of ``bg_derivatives``; docs/benchmarks.md, "gcc time (issue 9)"):
+
+    ================================  ==========  =========  ==============
+    model, flags                      gcc CPU     RHS        before
+    ================================  ==========  =========  ==============
+    mobile_manipulator.bg 23.6 k l.   3.7 s       10.6 us    -O2: 6.7 s, 11.1 us
+    chain N = 64, 46.7 k lines        9.9 s       243 us     -O1: 10.2 s, 420 us
+    ================================  ==========  =========  ==============
+
+    (-O2 on the chain: 18.8 s, 231 us.)  Other builds of the generated C
+    (the FMU export) can call this function to use the same flags.
+    """
+    if split_lines is None and n_statements <= BIG_PROGRAM:
+        return ["-O2"]
+    cc = cc or os.environ.get("BONDGRAPH_CC") or CC
+    return ["-O1", *FAST_BUILD_FLAGS] if _is_gcc(cc) else ["-O1"]
+
+
 def compiler_command(n_statements: int = 0, split_lines: int | None = None) -> list[str]:
     """The compiler and its flags (without file names).
 
     ``split_lines``: the source is split into translation units of bounded
-    functions (this many lines in all); gcc's time is then linear in the size
-    and ``-O2`` is used up to :data:`SPLIT_O2_LINES` lines (chain N = 32:
-    -O2 doubles gcc's CPU time, 7.5 -> 15.6 s, and makes the right-hand side
-    1.5x faster, 72 -> 46 us), ``-O1`` above.
+    functions (this many lines in all), whose compile time is linear in the
+    size.  The optimisation flags are those of :func:`optimisation_flags`.
     """
     cc = os.environ.get("BONDGRAPH_CC") or CC
-    if split_lines is not None:
-        opt = "-O1" if split_lines > SPLIT_O2_LINES else "-O2"
-    else:
-        opt = "-O1" if n_statements > BIG_PROGRAM else "-O2"
     # an undeclared function (the integer abs() sympy once printed for a
     # double) is an error, never a silent implicit declaration
-    return [cc, "-shared", "-fPIC", opt, "-std=c99", "-Werror=implicit-function-declaration",
-            f"-I{codegen_dir()}"]
+    return [cc, "-shared", "-fPIC", *optimisation_flags(n_statements, split_lines, cc), "-std=c99",
+            "-Werror=implicit-function-declaration", f"-I{codegen_dir()}"]
 
 
 #: A program that uses what generated code uses (the two headers and libm):
