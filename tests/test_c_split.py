@@ -178,9 +178,9 @@ def test_split_fmu_validates_and_matches_the_unsplit_fmu(monkeypatch, tmp_path):
     for chunk in (0, 25):
         monkeypatch.setenv("BONDGRAPH_C_CHUNK", str(chunk))
         path = export_fmu(system, tmp_path / f"finger_{chunk}.fmu")
-        with zipfile.ZipFile(path) as zf:
-            model_c = zf.read("sources/model.c").decode()
-        assert (len(split_units(model_c)) > 1) == (chunk > 0)
+        with zipfile.ZipFile(path) as zf:  # a split model C is model.c, model_1.c, ...
+            model_c = [n for n in zf.namelist() if n.startswith("sources/model")]
+        assert (len(model_c) > 1) == (chunk > 0)
         assert validate_fmu(str(path)) == []
         results[chunk] = simulate_fmu(str(path), fmi_type="CoSimulation", stop_time=T_FINGER, output_interval=h,
                                       input=table, output=names, start_values=TIGHT_CS)

@@ -9,6 +9,12 @@ and returns the path of a ``.fmu`` archive holding::
     sources/                                   everything needed to rebuild it
                                                except the FMI standard headers
 
+A big model C comes with unit marks (:func:`bondgraph.codegen.c.split_units`):
+it is then written as ``model.c`` plus ``model_1.c`` ... ``model_<k>.c``, one
+translation unit each, all listed in ``<SourceFiles>``, and compiled in
+parallel (``$BONDGRAPH_C_JOBS``) with the C backend's optimisation choice
+(:func:`bondgraph.codegen.c.compiler_command`).
+
 The FMI headers come from the installed FMPy (``<fmpy>/c-code``) and are
 passed with ``-I``; they are never copied into the FMU or the repository.
 """
@@ -49,6 +55,8 @@ __all__ = [
     "RUNTIME_HEADERS",
     "CODEGEN_HEADERS",
     "MODEL_SOURCE_NAME",
+    "model_source_files",
+    "compile_timeout",
 ]
 
 RUNTIME_SOURCES = ("bg_fmu.c", "bg_solvers.c")
@@ -56,6 +64,14 @@ RUNTIME_HEADERS = ("bg_solvers.h",)
 CODEGEN_HEADERS = ("bg_model.h", "bg_linalg.h")
 CONFIG_HEADER = "bg_fmu_config.h"
 MODEL_SOURCE_NAME = "model.c"
+#: flags of the runtime's own C files (small; the model C's flags are the C backend's)
+RUNTIME_OPT = ("-O2",)
+#: gcc limit per file: TIMEOUT_BASE seconds plus TIMEOUT_PER_LINE per line of the
+#: file (a 140 k line model C as one file took 1120 s of wall time at -O1 on the
+#: loaded test machine; an 8000 line unit some 10-60 s); $BONDGRAPH_CC_TIMEOUT
+#: (seconds, 0 = no limit) replaces it
+TIMEOUT_BASE = 600.0
+TIMEOUT_PER_LINE = 0.02
 _GUID_NAMESPACE = uuid.UUID("6f1c8a52-3b1e-4c57-9a55-0b6d1f3c2e10")
 _REPO = Path(__file__).resolve().parents[2]
 
@@ -254,13 +270,43 @@ def _check_binary(library: Path, description: FmuDescription) -> None:
 # build
 # ---------------------------------------------------------------------------
 
-def _compile(cmd: list[str], cwd: Path) -> None:
+def compile_timeout(lines: int = 0) -> float | None:
+    """Seconds gcc may take on a file of ``lines`` lines (None: no limit).
+
+    :data:`TIMEOUT_BASE` + :data:`TIMEOUT_PER_LINE` per line, or
+    ``$BONDGRAPH_CC_TIMEOUT`` seconds (``0``: no limit).
+    """
+    env = os.environ.get("BONDGRAPH_CC_TIMEOUT", "").strip()
+    if env:
+        try:
+            value = float(env)
+        except ValueError:
+            raise ExportError(f"BONDGRAPH_CC_TIMEOUT must be a number of seconds, not {env!r}") from None
+        if not (value >= 0.0) or value == float("inf"):
+            raise ExportError(f"BONDGRAPH_CC_TIMEOUT must be a finite number >= 0, not {env!r}")
+        return None if value == 0.0 else value
+    return TIMEOUT_BASE + TIMEOUT_PER_LINE * max(0, lines)
+
+
+def _compile(cmd: list[str], cwd: Path, *, what: str | None = None, lines: int = 0) -> None:
+    """Run one compiler (or linker) command in ``cwd``; ExportError on any failure.
+
+    ``what`` names the file for the messages, ``lines`` its size (the timeout
+    scales with it, see :func:`compile_timeout`).
+    """
+    limit = compile_timeout(lines)
     try:
-        proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=600)
+        proc = subprocess.run(cmd, cwd=cwd, capture_output=True, text=True, timeout=limit)
     except FileNotFoundError:
         raise ExportError(f"C compiler '{cmd[0]}' not found; install gcc to export FMUs") from None
     except subprocess.TimeoutExpired:
-        raise ExportError("the C compiler did not finish within 600 s") from None
+        target = f"compiling {what} ({lines:,} lines)" if what else "linking the FMU binary"
+        rule = ("set by $BONDGRAPH_CC_TIMEOUT" if os.environ.get("BONDGRAPH_CC_TIMEOUT", "").strip()
+                else f"{TIMEOUT_BASE:g} s + {TIMEOUT_PER_LINE * 1000:g} ms per line")
+        raise ExportError(f"the C compiler '{Path(cmd[0]).name}' did not finish {target} within "
+                          f"{limit:.0f} s (the limit is {rule}; set BONDGRAPH_CC_TIMEOUT=<seconds>, "
+                          "0 for no limit, to change it; a loaded machine or too many parallel "
+                          "jobs, $BONDGRAPH_C_JOBS, also slow it down)") from None
     except OSError as exc:
         raise ExportError(f"could not run the C compiler '{cmd[0]}': {exc}") from None
     if proc.returncode != 0:
@@ -268,18 +314,51 @@ def _compile(cmd: list[str], cwd: Path) -> None:
                           + (proc.stderr or proc.stdout).strip())
 
 
+def model_source_files(model_c_source: str) -> list[tuple[str, str]]:
+    """``(file name, text)`` of the model C's translation units under ``sources/``.
+
+    ``model.c`` holds the main unit (the contract functions); a source with
+    unit marks (:func:`bondgraph.codegen.c.split_units`) adds ``model_1.c``
+    ... ``model_<k>.c``, each with the shared prelude and its chunk functions.
+    """
+    from ..codegen.c import split_units
+
+    units = split_units(model_c_source)
+    stem = Path(MODEL_SOURCE_NAME).stem
+    return [(MODEL_SOURCE_NAME if k == 0 else f"{stem}_{k}.c", text) for k, text in enumerate(units)]
+
+
+def _model_flags(model_c_source: str, n_units: int, n_statements: int | None) -> list[str]:
+    """The C backend's flags for this model C, less what does not apply to an object file.
+
+    Split sources: :func:`~bondgraph.codegen.c.compiler_command` with the
+    source's line count (``-O2`` up to ``SPLIT_O2_LINES``, ``-O1`` above);
+    unsplit ones with ``n_statements`` (``-O1`` above ``BIG_PROGRAM``; unknown:
+    0, which gives ``-O2``).
+    """
+    from ..codegen.c import compiler_command
+
+    if n_units > 1:
+        cmd = compiler_command(0, model_c_source.count("\n"))
+    else:
+        cmd = compiler_command(int(n_statements or 0))
+    return [f for f in cmd[1:] if f not in ("-shared", "-fPIC") and not f.startswith("-I")]
+
+
 def build_fmu(model_c_source: str, description: FmuDescription, out_path: str | os.PathLike,
               fmi_type: str | Sequence[str] = "both", sources: bool = True, *,
               overwrite: bool = False, progress: Callable[[str], None] | None = None,
               compiler: str = "gcc", extra_cflags: Sequence[str] = (),
-              check_model: bool = True) -> Path:
+              check_model: bool = True, n_statements: int | None = None,
+              jobs: int | None = None) -> Path:
     """Compile ``model_c_source`` with the FMU runtime and package an FMI 2.0 FMU.
 
     Parameters
     ----------
     model_c_source
         Text of the generated model C (implements ``bg_model.h``; may include
-        ``bg_model.h``, ``bg_linalg.h`` and ``math.h`` only).
+        ``bg_model.h``, ``bg_linalg.h`` and ``math.h`` only).  With unit marks
+        it is written and compiled as several files (:func:`model_source_files`).
     description
         Variables, units, dependencies and solver defaults.  An empty ``guid``
         is derived from the model C, the runtime and the description.
@@ -293,12 +372,18 @@ def build_fmu(model_c_source: str, description: FmuDescription, out_path: str | 
     overwrite
         Replace an existing ``out_path``; without it an existing file is an error.
     progress
-        Called with a short message before each slow step.
+        Called with a short message before each slow step, and after each
+        compiled file (its size and time).
     compiler, extra_cflags
         The C compiler (default ``gcc``) and additional flags.
     check_model
         Load the compiled library in a subprocess and check that its sizes and
         names agree with ``description``.
+    n_statements
+        Program statements of the model (the C backend's measure, which picks
+        ``-O1`` for big unsplit programs); unknown: the flags of a small one.
+    jobs
+        Compiler processes at once (default ``$BONDGRAPH_C_JOBS``, else the CPUs).
 
     Returns
     -------
@@ -309,7 +394,8 @@ def build_fmu(model_c_source: str, description: FmuDescription, out_path: str | 
     ------
     ExportError
         Invalid description, existing output, missing gcc or FMPy, a compiler
-        error (its stderr is in the message) or a model/description mismatch.
+        error (its stderr is in the message), a compiler that exceeds its time
+        limit (:func:`compile_timeout`) or a model/description mismatch.
     """
     say = progress or (lambda _msg: None)
     types = _fmi_types(fmi_type)
@@ -326,9 +412,16 @@ def build_fmu(model_c_source: str, description: FmuDescription, out_path: str | 
     cc = shutil.which(compiler)
     if cc is None:
         raise ExportError(f"C compiler '{compiler}' not found on PATH; install gcc to export FMUs")
+    compile_timeout()  # a bad $BONDGRAPH_CC_TIMEOUT is an error before the slow steps
     fmi_include = fmi_headers_dir()
     rt = runtime_dir()
     platform_dir, suffix = _platform_dir()
+    model_files = model_source_files(model_c_source)
+    model_flags = _model_flags(model_c_source, len(model_files), n_statements)
+    if jobs is None:
+        from ..codegen.c import _jobs
+
+        jobs = _jobs()
 
     d = description
     if not d.guid:
@@ -342,23 +435,32 @@ def build_fmu(model_c_source: str, description: FmuDescription, out_path: str | 
         src = root / "sources"
         src.mkdir(parents=True)
         say("writing sources")
-        (src / MODEL_SOURCE_NAME).write_text(model_c_source, encoding="utf-8")
+        for name, text in model_files:
+            (src / name).write_text(text, encoding="utf-8")
         for name in RUNTIME_SOURCES + RUNTIME_HEADERS:
             shutil.copyfile(rt / name, src / name)
         for name in CODEGEN_HEADERS:
             (src / name).write_text(codegen_header(name), encoding="utf-8")
         (src / CONFIG_HEADER).write_text(render_config_header(d, types), encoding="utf-8")
-        c_files = [MODEL_SOURCE_NAME, *RUNTIME_SOURCES]
+        c_files = [name for name, _ in model_files] + list(RUNTIME_SOURCES)
 
         bin_dir = root / "binaries" / platform_dir
         bin_dir.mkdir(parents=True)
         library = bin_dir / (d.identifier + suffix)
-        say(f"compiling {d.identifier}{suffix} with {compiler}")
+        if len(model_files) > 1:
+            say(f"compiling {d.identifier}{suffix} with {compiler}: the model C in {len(model_files)} "
+                f"units ({model_c_source.count(chr(10)):,} lines, {' '.join(model_flags[:1])}), "
+                f"{jobs} at a time")
+        else:
+            say(f"compiling {d.identifier}{suffix} with {compiler}")
         from .objcache import compile_objects  # objects are cached (bondgraph.cache, HMAC-checked)
-        objects = compile_objects(cc, ["-fPIC", "-O2", "-Werror=implicit-function-declaration", "-I.", "-I", str(fmi_include),
-                                       *extra_cflags],
-                                  src, c_files, Path(tmp), say=say)
-        _compile([cc, "-shared", *extra_cflags, *[str(o) for o in objects], "-o", str(library), "-lm"], Path(tmp))
+        per_file = {name: model_flags for name, _ in model_files}
+        per_file.update({name: list(RUNTIME_OPT) for name in RUNTIME_SOURCES})
+        objects = compile_objects(cc, ["-fPIC", "-Werror=implicit-function-declaration", "-I.", "-I",
+                                       str(fmi_include), *extra_cflags],
+                                  src, c_files, Path(tmp), jobs=jobs, say=say, file_flags=per_file)
+        _compile([cc, "-shared", *extra_cflags, *[str(o) for o in objects], "-o", str(library), "-lm"],
+                 Path(tmp))
         if check_model:
             say("checking the compiled model against the description")
             _check_binary(library, d)

@@ -12,7 +12,8 @@ headers produced it before:
   start values), so it is reused only for the same description;
 * the model C is reused when the model, the code generator and the flags
   are unchanged (exporting the same model again, with other solver defaults
-  or another output file, only links).
+  or another output file, only links); a split model C (``model.c``,
+  ``model_1.c``, ...) is cached unit by unit.
 
 The key is a SHA-256 of the compiler command, the resolved compiler path with
 its size and modification time, the platform, the C text and the names and
@@ -34,9 +35,11 @@ import re
 import shutil
 import sys
 import tempfile
+import threading
+import time
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
-from typing import Callable, Sequence
+from typing import Callable, Mapping, Sequence
 
 
 __all__ = ["compile_objects", "object_key"]
@@ -110,39 +113,62 @@ def _included(dirs: Sequence[Path], name: str) -> list[bytes]:
 
 def compile_objects(cc: str, flags: Sequence[str], src: Path, c_files: Sequence[str],
                     build: Path, *, jobs: int | None = None,
-                    say: Callable[[str], None] = lambda _m: None) -> list[Path]:
+                    say: Callable[[str], None] = lambda _m: None,
+                    file_flags: Mapping[str, Sequence[str]] | None = None) -> list[Path]:
     """Object files (in ``build``) of ``src/<c_files>``: from the cache or compiled now.
 
     ``flags`` are the compile flags without ``-c``/``-o`` and file names (they
     are part of the key, include paths too: ``src`` itself is the working
-    folder of the compiler and must be named as ``-I.``, not by its temporary path).  Misses are compiled in parallel
-    (``jobs``, default the number of CPUs, at most the number of misses).
+    folder of the compiler and must be named as ``-I.``, not by its temporary path);
+    ``file_flags[name]`` are added for that file (its optimisation level, say).
+    Misses are compiled in parallel (``jobs``, default the number of CPUs, at
+    most the number of misses), biggest first; each compiled file is reported
+    through ``say`` with its size and time.  After the first failure no new
+    compiler starts; the error (an ExportError) is raised once the running
+    ones have finished.
     """
     from .. import cache
     from .fmu import _compile as _run
 
-    cmd = [cc, "-c", *flags]
+    extra = dict(file_flags or {})
     dirs = _include_dirs(src, flags)
     folder = _folder()
     objects: list[Path] = []
-    misses: list[tuple[str, Path, Path | None]] = []
+    misses: list[tuple[str, list[str], Path, Path | None, int]] = []
     for name in c_files:
         obj = build / (Path(name).stem + ".o")
         objects.append(obj)
-        key = object_key((src / name).read_bytes(), _included(dirs, name), cmd)
+        cmd = [cc, "-c", *flags, *extra.get(name, ())]
+        text = (src / name).read_bytes()
+        key = object_key(text, _included(dirs, name), cmd)
         entry = folder / f"{_PREFIX}{key}.o" if folder is not None else None
         if entry is not None and cache.verify_file(entry):
             shutil.copyfile(entry, obj)
             continue
-        misses.append((name, obj, entry))
+        misses.append((name, cmd, obj, entry, text.count(b"\n")))
     if not misses:
         say("compiled objects reused from the cache")
         return objects
     say("compiling " + ", ".join(m[0] for m in misses))
+    total = len(misses)
+    done = [0]
+    lock = threading.Lock()
+    failed = threading.Event()
 
-    def one(item: tuple[str, Path, Path | None]) -> None:
-        name, obj, entry = item
-        _run(cmd + [name, "-o", str(obj)], src)
+    def one(item: tuple[str, list[str], Path, Path | None, int]) -> None:
+        name, cmd, obj, entry, lines = item
+        if failed.is_set():
+            return
+        t0 = time.perf_counter()
+        try:
+            _run(cmd + [name, "-o", str(obj)], src, what=name, lines=lines)
+        except BaseException:
+            failed.set()
+            raise
+        with lock:
+            done[0] += 1
+            say(f"compiled {name} ({lines:,} lines, {' '.join(f for f in cmd if f.startswith('-O'))}) "
+                f"in {time.perf_counter() - t0:.1f} s [{done[0]}/{total}]")
         if entry is None:
             return
         try:  # store a signed copy; a full or changed cache folder only costs the reuse
@@ -158,12 +184,16 @@ def compile_objects(cc: str, flags: Sequence[str], src: Path, c_files: Sequence[
         except OSError:
             pass
 
+    order = sorted(misses, key=lambda m: -m[4])  # the longest first: the last to finish is short
     n = max(1, min(len(misses), jobs or os.cpu_count() or 1))
     if n == 1:
-        for item in misses:
+        for item in order:
             one(item)
     else:
         with ThreadPoolExecutor(n) as pool:
-            for f in [pool.submit(one, item) for item in misses]:
-                f.result()
+            futures = [pool.submit(one, item) for item in order]
+            errors = [f.exception() for f in futures]
+        first = next((e for e in errors if e is not None), None)
+        if first is not None:
+            raise first
     return objects

@@ -528,7 +528,7 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
         ``overwrite``, C that cannot be generated, missing gcc or FMPy, a
         compile error.
     """
-    from ..codegen.c import _want_symbolic_jacobian, generate_c
+    from ..codegen.c import _count_statements, _want_symbolic_jacobian, generate_c
 
     say = progress or (lambda _msg: None)
     out = Path(out_path)
@@ -552,7 +552,7 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
         raise ExportError(f"cannot generate C for model '{system.name}'",
                           diagnostics=exc.diagnostics) from None
     return build_fmu(source, desc, out, fmi_type=fmi_type, sources=sources,
-                     overwrite=overwrite, progress=progress)
+                     overwrite=overwrite, progress=progress, n_statements=_count_statements(system))
 
 
 def export_file(path: str | os.PathLike, out_path: str | os.PathLike, *,
