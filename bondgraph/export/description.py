@@ -51,11 +51,13 @@ __all__ = [
     "FMI_TYPES",
     "SOLVER_DORMAND_PRINCE",
     "SOLVER_ROSENBROCK",
+    "SOLVER_DOP853",
 ]
 
 FMI_TYPES = ("ModelExchange", "CoSimulation")
 SOLVER_DORMAND_PRINCE = 0  # explicit adaptive Dormand-Prince 5(4)
 SOLVER_ROSENBROCK = 1  # stiff RODAS4 (Rosenbrock, L-stable, uses df/dx)
+SOLVER_DOP853 = 2  # Dormand-Prince 8(5,3), explicit, for tight tolerances
 
 
 # ---------------------------------------------------------------------------
@@ -451,8 +453,8 @@ def check_description(description: FmuDescription) -> None:
                 if not (isinstance(j, int) and 0 <= j < len(d.inputs)):
                     err(f"{what} {i}: input index {j!r} out of range")
     s = d.solver
-    if s.solver not in (SOLVER_DORMAND_PRINCE, SOLVER_ROSENBROCK):
-        err(f"solver must be 0 (Dormand-Prince) or 1 (Rosenbrock), not {s.solver!r}")
+    if s.solver not in (SOLVER_DORMAND_PRINCE, SOLVER_ROSENBROCK, SOLVER_DOP853):
+        err(f"solver must be 0 (Dormand-Prince), 1 (Rosenbrock) or 2 (DOP853), not {s.solver!r}")
     if not (_finite(s.rtol) and s.rtol > 0):
         err(f"rtol must be > 0, not {s.rtol!r}")
     if not (_finite(s.atol) and s.atol > 0):
@@ -659,8 +661,9 @@ def render_model_description(description: FmuDescription,
             "Co-Simulation solver: largest internal step (0 = no limit)", "Real",
             {"unit": "s", "start": _num(s.max_step), "min": "0"})
         var("_solver", lay.solver, tun,
-            "Co-Simulation solver: 0 = Dormand-Prince 5(4) adaptive, 1 = RODAS4 stiff Rosenbrock",
-            "Integer", {"start": str(int(s.solver)), "min": "0", "max": "1"})
+            "Co-Simulation solver: 0 = Dormand-Prince 5(4) adaptive, 1 = RODAS4 stiff Rosenbrock, "
+            "2 = DOP853 Dormand-Prince 8(5,3)",
+            "Integer", {"start": str(int(s.solver)), "min": "0", "max": "2"})
         var("_n_steps", lay.n_steps, {"causality": "local", "variability": "discrete"},
             "Co-Simulation solver: accepted internal steps so far", "Integer", {})
 

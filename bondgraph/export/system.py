@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Callable, Mapping
 
 from ..errors import BondGraphError, Diagnostic, ExportError
 from .description import (
+    SOLVER_DOP853,
     SOLVER_DORMAND_PRINCE,
     SOLVER_ROSENBROCK,
     FmuDependency,
@@ -55,7 +56,7 @@ __all__ = [
 ]
 
 #: Co-Simulation solver names accepted by :func:`export_fmu`.
-SOLVERS = {"dopri5": SOLVER_DORMAND_PRINCE, "rodas4": SOLVER_ROSENBROCK}
+SOLVERS = {"dopri5": SOLVER_DORMAND_PRINCE, "rodas4": SOLVER_ROSENBROCK, "dop853": SOLVER_DOP853}
 
 #: ``DefaultExperiment`` tolerance written by :func:`export_fmu`: the relative
 #: tolerance an importer uses when its user gives none.  FMPy's CVode (atol =

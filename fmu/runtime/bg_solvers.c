@@ -1,5 +1,6 @@
 /*
- * bg_solvers.c -- Dormand-Prince 5(4) and RODAS4 with step-size control.
+ * bg_solvers.c -- Dormand-Prince 5(4), Dormand-Prince 8(5,3) and RODAS4 with
+ * step-size control.
  * See bg_solvers.h for the interface.  Plain C99, only <math.h>.
  */
 #include "bg_solvers.h"
@@ -14,7 +15,7 @@
 size_t bg_ode_work_doubles(int n)
 {
     size_t m = (size_t)(n > 0 ? n : 1);
-    return 12 * m + 2 * m * m + 8;
+    return 16 * m + 2 * m * m + 8;
 }
 
 const char *bg_ode_strerror(int code)
@@ -218,6 +219,151 @@ int bg_ode_dopri5(bg_ode *s, bg_ode_rhs f, void *ctx,
                 h *= 0.2;
             } else {
                 h *= fmax(0.2, 0.9 * pow(en, -0.2));
+            }
+            if (step_too_small(t, h)) { s->t_fail = t; return BG_ODE_STEP_TOO_SMALL; }
+        }
+    }
+}
+
+/* ----------------------------------------------------------------------
+ * Dormand-Prince 8(5,3) (DOP853 of Hairer, Norsett & Wanner, Solving ODEs I,
+ * sect. II.5 and II.10): 12 stages of order 8, the 13th evaluation at the
+ * new point is the first stage of the next step (FSAL).  Error estimate of
+ * dop853.f: a 5th-order estimate err5 corrected by a 3rd-order one err3,
+ *   err = h * |err5|^2 / sqrt(n * (|err5|^2 + 0.01 |err3|^2)),
+ * both norms scaled by atol + rtol*max(|x0_i|, |x1_i|).  The coefficients are
+ * the published ones (as printed in dop853.f), to double precision.
+ * ---------------------------------------------------------------------- */
+static const double d8_c[12] = {0.0, 0.05260015195876773, 0.0789002279381516, 0.1183503419072274, 0.2816496580927726, 0.3333333333333333, 0.25, 0.3076923076923077, 0.6512820512820513, 0.6, 0.8571428571428571, 1.0};
+/* stage matrix: row i holds a_ij, j < i */
+static const double d8_a[12][12] = {
+    {0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {0.05260015195876773, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {0.0197250569845379, 0.0591751709536137, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {0.02958758547680685, 0.0, 0.08876275643042054, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {0.2413651341592667, 0.0, -0.8845494793282861, 0.924834003261792, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {0.037037037037037035, 0.0, 0.0, 0.17082860872947386, 0.12546768756682242, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {0.037109375, 0.0, 0.0, 0.17025221101954405, 0.06021653898045596, -0.017578125, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {0.03709200011850479, 0.0, 0.0, 0.17038392571223998, 0.10726203044637328, -0.015319437748624402, 0.008273789163814023, 0.0, 0.0, 0.0, 0.0, 0.0},
+    {0.6241109587160757, 0.0, 0.0, -3.3608926294469414, -0.868219346841726, 27.59209969944671, 20.154067550477894, -43.48988418106996, 0.0, 0.0, 0.0, 0.0},
+    {0.47766253643826434, 0.0, 0.0, -2.4881146199716677, -0.590290826836843, 21.230051448181193, 15.279233632882423, -33.28821096898486, -0.020331201708508627, 0.0, 0.0, 0.0},
+    {-0.9371424300859873, 0.0, 0.0, 5.186372428844064, 1.0914373489967295, -8.149787010746927, -18.52006565999696, 22.739487099350505, 2.4936055526796523, -3.0467644718982196, 0.0, 0.0},
+    {2.273310147516538, 0.0, 0.0, -10.53449546673725, -2.0008720582248625, -17.9589318631188, 27.94888452941996, -2.8589982771350235, -8.87285693353063, 12.360567175794303, 0.6433927460157636, 0.0},
+};
+static const double d8_b[12] = {0.054293734116568765, 0.0, 0.0, 0.0, 0.0, 4.450312892752409, 1.8915178993145003, -5.801203960010585, 0.3111643669578199, -0.1521609496625161, 0.20136540080403034, 0.04471061572777259};
+static const double d8_e5[12] = {0.01312004499419488, 0.0, 0.0, 0.0, 0.0, -1.2251564463762044, -0.4957589496572502, 1.6643771824549864, -0.35032884874997366, 0.3341791187130175, 0.08192320648511571, -0.022355307863886294};
+static const double d8_e3[12] = {-0.18980075407240762, 0.0, 0.0, 0.0, 0.0, 4.450312892752409, 1.8915178993145003, -5.801203960010585, -0.4226823213237919, -0.1521609496625161, 0.20136540080403034, 0.02265179219836082};
+
+int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
+                  double t0, double t1, double *x)
+{
+    const int n = s->n;
+    if (n <= 0 || !(t1 > t0)) return BG_ODE_OK;
+    double *w = s->work;
+    double *k[13];
+    for (int i = 0; i < 13; ++i) k[i] = w + i * n;
+    double *y = w + 13 * n, *xn = w + 14 * n;
+    long max_steps = s->max_steps > 0 ? s->max_steps : BG_ODE_DEFAULT_MAX_STEPS;
+    double hmax = t1 - t0;
+    if (s->max_step > 0.0 && s->max_step < hmax) hmax = s->max_step;
+
+    int rc, reuse = s->f0 != NULL && s->f0_valid;
+    s->f0_valid = 0;
+    if (reuse) {
+        memcpy(k[0], s->f0, (size_t)n * sizeof(double));
+    } else {
+        s->n_rhs++;
+        rc = classify(s, f(ctx, t0, x, k[0]), t0, 1);
+        if (rc) return rc;
+        if (!all_finite(n, k[0])) { s->t_fail = t0; return BG_ODE_NONFINITE; }
+    }
+
+    double h = s->h > 0.0 ? s->h : initial_step(s, f, ctx, t0, x, k[0], hmax, 8, y, k[1]);
+    h = fmin(h, hmax);
+    double t = t0;
+    int rejected = 0, soft = 0;
+    long steps = 0;
+
+    for (;;) {
+        if (steps++ >= max_steps) { s->t_fail = t; return BG_ODE_TOO_MANY_STEPS; }
+        int last = 0;
+        double hprop = h;
+        if (t + 1.01 * h >= t1) { h = t1 - t; last = 1; }
+        if (step_too_small(t, h) && !last) { s->t_fail = t; return BG_ODE_STEP_TOO_SMALL; }
+
+        int bad = 0;
+        for (int st = 1; st < 12 && !bad; ++st) {
+            const double *a = d8_a[st];
+            for (int i = 0; i < n; ++i) {
+                double acc = 0.0;
+                for (int j = 0; j < st; ++j) acc += a[j] * k[j][i];
+                y[i] = x[i] + h * acc;
+            }
+            double ts = (st == 11 && last) ? t1 : t + d8_c[st] * h;
+            s->n_rhs++;
+            int r_ = f(ctx, ts, y, k[st]);
+            if (r_ != 0) { rc = classify(s, r_, ts, 0); if (rc) return rc; bad = 1; }
+        }
+        double en = HUGE_VAL;
+        if (!bad) {
+            double e5 = 0.0, e3 = 0.0;
+            for (int i = 0; i < n; ++i) {
+                double acc = 0.0, a5 = 0.0, a3 = 0.0;
+                for (int j = 0; j < 12; ++j) {
+                    acc += d8_b[j] * k[j][i];
+                    a5 += d8_e5[j] * k[j][i];
+                    a3 += d8_e3[j] * k[j][i];
+                }
+                xn[i] = x[i] + h * acc;
+                double sc = s->atol + s->rtol * fmax(fabs(x[i]), fabs(xn[i]));
+                e5 += (a5 / sc) * (a5 / sc);
+                e3 += (a3 / sc) * (a3 / sc);
+            }
+            double denom = e5 + 0.01 * e3;
+            en = denom > 0.0 ? h * e5 / sqrt(denom * (double)n) : 0.0;
+            if (!isfinite(en) || !all_finite(n, xn)) en = HUGE_VAL;
+        }
+        if (en <= 1.0) {
+            /* accepted: the FSAL evaluation at the new point */
+            s->n_rhs++;
+            double tn = last ? t1 : t + h;
+            int r_ = f(ctx, tn, xn, k[12]);
+            if (r_ != 0 || !all_finite(n, k[12])) {
+                rc = classify(s, r_ != 0 ? r_ : BG_ODE_RHS_SOFT, tn, 0);
+                if (rc) return rc;
+                en = HUGE_VAL;  /* not finite at the new point: retry smaller */
+            }
+        }
+
+        if (en <= 1.0) {
+            soft = 0;
+            s->n_accepted++;
+            double fac = en > 0.0 ? 0.9 * pow(en, -0.125) : 6.0;
+            fac = fmin(6.0, fmax(0.333, fac));
+            if (rejected) fac = fmin(fac, 1.0);
+            double hnew = h * fac;
+            memcpy(x, xn, (size_t)n * sizeof(double));
+            double *tmp = k[0]; k[0] = k[12]; k[12] = tmp;  /* FSAL */
+            rejected = 0;
+            if (last) {
+                s->h = fmax(hnew, fmin(hprop, hmax));
+                if (s->max_step > 0.0) s->h = fmin(s->h, s->max_step);
+                if (s->f0 != NULL) {
+                    memcpy(s->f0, k[0], (size_t)n * sizeof(double));
+                    s->f0_valid = 1;
+                }
+                return BG_ODE_OK;
+            }
+            t += h;
+            h = fmin(hnew, hmax);
+        } else {
+            s->n_rejected++;
+            rejected = 1;
+            if (en == HUGE_VAL) {
+                if (++soft > BG_ODE_MAX_SOFT_RETRIES) { s->t_fail = t; return BG_ODE_NONFINITE; }
+                h *= 0.2;
+            } else {
+                h *= fmax(0.333, 0.9 * pow(en, -0.125));
             }
             if (step_too_small(t, h)) { s->t_fail = t; return BG_ODE_STEP_TOO_SMALL; }
         }

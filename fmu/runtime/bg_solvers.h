@@ -7,6 +7,9 @@
  *
  *   bg_ode_dopri5 : Dormand-Prince 5(4), explicit, FSAL (Hairer's DOPRI5
  *                   coefficients and error estimator).
+ *   bg_ode_dop853 : Dormand-Prince 8(5,3), explicit, order 8, FSAL (Hairer,
+ *                   Norsett & Wanner's DOP853 coefficients and its combined
+ *                   5th/3rd-order error estimate); for tight tolerances.
  *   bg_ode_rodas4 : RODAS4, a 6-stage L-stable stiffly accurate Rosenbrock
  *                   method of order 4(3) (Hairer & Wanner, Solving ODEs II,
  *                   sect. IV.7) using the analytic Jacobian df/dx and a
@@ -31,6 +34,7 @@
 
 #define BG_ODE_DOPRI5 0
 #define BG_ODE_RODAS4 1
+#define BG_ODE_DOP853 2
 
 /* Callbacks return 0 on success, BG_ODE_RHS_SOFT when the values are not
  * finite (the integrator rejects the step and retries with a smaller one;
@@ -55,7 +59,7 @@ typedef struct {
     /* diagnostics of the last failure */
     int model_status;    /* error code returned by f / jac                   */
     double t_fail;       /* time at which the failure happened               */
-    /* first-same-as-last carried over calls (Dormand-Prince only): when f0 is
+    /* first-same-as-last carried over calls (the Dormand-Prince methods): when f0 is
        not NULL, a successful call leaves f(t1, x(t1)) in f0 and sets
        f0_valid; a call that finds f0_valid set uses f0 as f(t0, x) instead of
        evaluating it (the caller clears f0_valid whenever t, x, the inputs or
@@ -70,6 +74,9 @@ typedef struct {
 size_t bg_ode_work_doubles(int n);
 
 int bg_ode_dopri5(bg_ode *s, bg_ode_rhs f, void *ctx,
+                  double t0, double t1, double *x);
+
+int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
                   double t0, double t1, double *x);
 
 int bg_ode_rodas4(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
