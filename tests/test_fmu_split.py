@@ -1,0 +1,260 @@
+"""FMUs of split model C (issue 9) and the DOP853 Co-Simulation solver.
+
+* A model forced into several translation units (a tiny ``$BONDGRAPH_C_CHUNK``,
+  as in ``tests/test_c_split.py``) is exported as an FMU: ``sources/`` holds
+  ``model.c``, ``model_1.c`` ... and ``<SourceFiles>`` lists every one of
+  them; fmpy's Co-Simulation run agrees with scipy (DOP853, rtol 1e-11) to
+  the tolerance of a tight CS run, and a binary rebuilt by hand from the
+  listed sources alone gives the same numbers to the last bit.
+* ``bg_ode_dop853`` (``fmu/runtime/bg_solvers.c``, called through ctypes):
+  the damped oscillator against ``expm`` (relative 1e-9 at rtol 1e-11), and
+  its order: with fixed steps h, 2h, 4h the error falls like h^8 (observed
+  order within 7.4-8.6; Dormand-Prince 5(4) gives 5, which shows the check
+  tells them apart); 12 evaluations per step, FSAL.
+* The gcc time limit (``$BONDGRAPH_CC_TIMEOUT``) gives a clear ExportError.
+"""
+from __future__ import annotations
+
+import ctypes
+import math
+import shutil
+import subprocess
+import sys
+import zipfile
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.linalg import expm
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from bondgraph.errors import ExportError  # noqa: E402
+
+REPO = Path(__file__).resolve().parents[1]
+RUNTIME = REPO / "fmu" / "runtime"
+
+needs_gcc = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("BONDGRAPH_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "bg-cache"))
+
+
+# ---------------------------------------------------------------------------
+# the solvers through ctypes
+# ---------------------------------------------------------------------------
+
+class Ode(ctypes.Structure):  # bg_ode of fmu/runtime/bg_solvers.h
+    _fields_ = [("n", ctypes.c_int), ("rtol", ctypes.c_double), ("atol", ctypes.c_double),
+                ("max_step", ctypes.c_double), ("h", ctypes.c_double), ("max_steps", ctypes.c_long),
+                ("n_accepted", ctypes.c_long), ("n_rejected", ctypes.c_long), ("n_rhs", ctypes.c_long),
+                ("n_jac", ctypes.c_long), ("model_status", ctypes.c_int), ("t_fail", ctypes.c_double),
+                ("f0", ctypes.POINTER(ctypes.c_double)), ("f0_valid", ctypes.c_int),
+                ("work", ctypes.POINTER(ctypes.c_double)), ("iwork", ctypes.POINTER(ctypes.c_int))]
+
+
+RHS = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double,
+                       ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_double))
+
+
+@pytest.fixture(scope="module")
+def solvers(tmp_path_factory):
+    if shutil.which("gcc") is None:
+        pytest.skip("needs gcc")
+    lib = tmp_path_factory.mktemp("solvers") / "bg_solvers.so"
+    subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-std=c99", "-I", str(RUNTIME),
+                    str(RUNTIME / "bg_solvers.c"), "-o", str(lib), "-lm"], check=True)
+    so = ctypes.CDLL(str(lib))
+    so.bg_ode_work_doubles.restype = ctypes.c_size_t
+    so.bg_ode_work_doubles.argtypes = [ctypes.c_int]
+    for name in ("bg_ode_dopri5", "bg_ode_dop853"):
+        getattr(so, name).argtypes = [ctypes.POINTER(Ode), RHS, ctypes.c_void_p, ctypes.c_double,
+                                      ctypes.c_double, ctypes.POINTER(ctypes.c_double)]
+    return so
+
+
+def linear_rhs(A: np.ndarray):
+    n = A.shape[0]
+
+    def f(_ctx, _t, x, dx):
+        v = np.ctypeslib.as_array(x, (n,))
+        np.ctypeslib.as_array(dx, (n,))[:] = A @ v
+        return 0
+
+    return RHS(f)
+
+
+def integrate(so, method: str, A: np.ndarray, x0, times, *, rtol, atol, h=0.0, max_step=0.0):
+    """x at ``times`` (the first is the start), one solver call per interval, FSAL carried."""
+    n = A.shape[0]
+    work = (ctypes.c_double * so.bg_ode_work_doubles(n))()
+    iwork = (ctypes.c_int * n)()
+    f0 = (ctypes.c_double * n)()
+    ode = Ode(n=n, rtol=rtol, atol=atol, max_step=max_step, h=h, max_steps=0, work=work, iwork=iwork, f0=f0)
+    x = (ctypes.c_double * n)(*x0)
+    rhs = linear_rhs(A)
+    out = [np.array(x0, float)]
+    for t0, t1 in zip(times[:-1], times[1:]):
+        rc = getattr(so, method)(ctypes.byref(ode), rhs, None, t0, t1, x)
+        assert rc == 0
+        out.append(np.array(x[:]))
+    return np.array(out), ode
+
+
+def oscillator(omega=3.0, zeta=0.1):
+    return np.array([[0.0, 1.0], [-omega * omega, -2.0 * zeta * omega]])
+
+
+def test_dop853_oscillator_matches_expm(solvers):
+    A = oscillator()
+    x0 = [1.0, -0.5]
+    times = np.linspace(0.0, 5.0, 51)
+    xs, ode = integrate(solvers, "bg_ode_dop853", A, x0, times, rtol=1e-11, atol=1e-13)
+    exact = np.array([expm(A * t) @ x0 for t in times])
+    err = np.max(np.abs(xs - exact)) / np.max(np.abs(exact))
+    assert err < 1e-9, err
+    assert ode.n_rejected <= ode.n_accepted // 5
+    # FSAL: 12 evaluations per accepted step (11 per rejected one), one at the start,
+    # the initial-step estimate's one, and nothing else
+    assert ode.n_rhs == 1 + 1 + 12 * ode.n_accepted + 11 * ode.n_rejected
+
+
+def test_dop853_is_cheaper_than_dopri5_at_tight_tolerance(solvers):
+    """The reason to have it: at rtol 1e-10 it needs far fewer evaluations for the same accuracy."""
+    A = np.array([[0.0, 1.0, 0.0], [-4.0, -0.1, 1.0], [0.0, -1.0, -0.3]])
+    x0 = [1.0, 0.0, 0.5]
+    times = np.linspace(0.0, 10.0, 11)
+    exact = np.array([expm(A * t) @ x0 for t in times])
+    evals = {}
+    for method in ("bg_ode_dopri5", "bg_ode_dop853"):
+        xs, ode = integrate(solvers, method, A, x0, times, rtol=1e-10, atol=1e-12)
+        assert np.max(np.abs(xs - exact)) < 1e-7
+        evals[method] = ode.n_rhs
+    assert evals["bg_ode_dop853"] < 0.6 * evals["bg_ode_dopri5"], evals
+
+
+@pytest.mark.parametrize("method,order", [("bg_ode_dop853", 8), ("bg_ode_dopri5", 5)])
+def test_observed_order(solvers, method, order):
+    """Fixed steps (tolerance so loose that every step is accepted, max_step = h): error ~ h^order."""
+    A = np.array([[0.0, 1.0], [-1.0, 0.0]])  # x'' = -x
+    x0, T = [1.0, 0.0], 2.0
+    exact = expm(A * T) @ x0
+    errors = []
+    steps = (4, 8, 16) if order == 8 else (8, 16, 32)
+    for n in steps:
+        h = T / n
+        xs, ode = integrate(solvers, method, A, x0, [0.0, T], rtol=1e6, atol=1e6, h=h, max_step=h)
+        assert ode.n_accepted == n and ode.n_rejected == 0
+        errors.append(np.max(np.abs(xs[-1] - exact)))
+    observed = [math.log2(a / b) for a, b in zip(errors, errors[1:])]
+    assert all(order - 0.6 < p < order + 0.6 for p in observed), (errors, observed)
+
+
+# ---------------------------------------------------------------------------
+# FMUs of split model C
+# ---------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def split_fmu(tmp_path_factory):
+    """pendulum2 (a state-dependent mass matrix) exported with chunks of 6 lines: several units."""
+    if shutil.which("gcc") is None:
+        pytest.skip("needs gcc")
+    pytest.importorskip("fmpy")
+    from test_c_backend import pendulum2
+
+    from bondgraph.export import export_fmu
+
+    system = pendulum2()
+    said: list[str] = []
+    with pytest.MonkeyPatch.context() as mp:
+        mp.setenv("BONDGRAPH_C_CHUNK", "6")
+        mp.setenv("BONDGRAPH_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "bg-cache"))
+        path = export_fmu(system, tmp_path_factory.mktemp("split") / "pendulum2.fmu", progress=said.append)
+    return system, path, said
+
+
+def _listed_sources(path) -> list[str]:
+    from fmpy import read_model_description
+
+    md = read_model_description(str(path))
+    files = md.coSimulation.sources if hasattr(md.coSimulation, "sources") else None
+    if not files:
+        files = md.buildConfigurations[0].sourceFileSets[0].sourceFiles
+    return list(files)
+
+
+@needs_gcc
+def test_split_model_c_is_several_listed_sources_and_runs(split_fmu):
+    from fmpy import simulate_fmu
+    from fmpy.validation import validate_fmu
+    from test_fmu_export import REFERENCE, TIGHT_CS, max_rel_error
+
+    from bondgraph.simulate import simulate
+
+    system, path, said = split_fmu
+    with zipfile.ZipFile(path) as zf:
+        names = zf.namelist()
+        units = sorted(n for n in names if n.startswith("sources/model"))
+        texts = {n: zf.read(n).decode() for n in units}
+    assert len(units) >= 3 and "sources/model.c" in units and "sources/model_1.c" in units
+    assert all("@bg-unit" not in t for t in texts.values())  # each file is one unit
+    listed = _listed_sources(path)
+    assert sorted(f"sources/{n}" for n in listed if n.startswith("model")) == units
+    assert {"bg_fmu.c", "bg_solvers.c"} <= set(listed)
+    assert any(m.startswith("compiled model_1.c (") for m in said)  # progress per unit
+    assert validate_fmu(str(path)) == []
+
+    stop, h = 2.0, 0.01
+    ref = simulate(system, stop, step=h, options=REFERENCE, backend="numpy")
+    names = system.output_names
+    for solver in (0, 2):
+        res = simulate_fmu(str(path), fmi_type="CoSimulation", stop_time=stop, output_interval=h,
+                           output=names, start_values={**TIGHT_CS, "_solver": solver})
+        # TIGHT_CS is rtol 1e-10: a global error of 1e-7 (relative to each signal's
+        # largest magnitude) leaves a margin of 1000
+        assert max_rel_error(res, ref, names) < 1e-7, solver
+    moved = [np.ptp(ref[n]) for n in names]
+    assert max(moved) > 0.1  # the pendulum swings: not a trivial agreement at rest
+
+
+@needs_gcc
+def test_source_fmu_of_split_model_rebuilds_from_listed_sources(split_fmu, tmp_path):
+    from fmpy import extract, read_model_description, simulate_fmu
+
+    from bondgraph.export.fmu import fmi_headers_dir
+
+    _system, path, _said = split_fmu
+    run = dict(fmi_type="CoSimulation", stop_time=1.0, output_interval=0.01,
+               start_values={"_rtol": 1e-9, "_atol": 1e-12})
+    before = simulate_fmu(str(path), **run)
+    unzip = Path(extract(str(path), unzipdir=str(tmp_path / "unzipped")))
+    md = read_model_description(str(unzip))
+    target = unzip / "binaries" / "linux64" / f"{md.coSimulation.modelIdentifier}.so"
+    target.unlink()
+    files = _listed_sources(unzip)
+    subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-I", str(unzip / "sources"), "-I", str(fmi_headers_dir()),
+                    *[str(unzip / "sources" / f) for f in files], "-o", str(target), "-lm"],
+                   check=True, capture_output=True, text=True)
+    after = simulate_fmu(str(unzip), **run)
+    for n in before.dtype.names:
+        np.testing.assert_array_equal(after[n], before[n])
+
+
+@needs_gcc
+def test_compiler_time_limit_is_a_clear_error(tmp_path, monkeypatch):
+    pytest.importorskip("fmpy")
+    from test_fmu_runtime import oscillator_description, source
+
+    from bondgraph.export import build_fmu
+
+    monkeypatch.setenv("BONDGRAPH_CACHE_DIR", str(tmp_path / "empty-cache"))
+    monkeypatch.setenv("BONDGRAPH_CC_TIMEOUT", "0.001")
+    with pytest.raises(ExportError, match=r"did not finish compiling \S+\.c \([\d,]+ lines\) within .*"
+                                          r"BONDGRAPH_CC_TIMEOUT"):
+        build_fmu(source("oscillator.c"), oscillator_description(), tmp_path / "osc.fmu")
+    monkeypatch.setenv("BONDGRAPH_CC_TIMEOUT", "soon")
+    with pytest.raises(ExportError, match="BONDGRAPH_CC_TIMEOUT must be a number"):
+        build_fmu(source("oscillator.c"), oscillator_description(), tmp_path / "osc.fmu")
+    assert not (tmp_path / "osc.fmu").exists()
