@@ -52,7 +52,10 @@ class Ode(ctypes.Structure):  # bg_ode of fmu/runtime/bg_solvers.h
                 ("n_accepted", ctypes.c_long), ("n_rejected", ctypes.c_long), ("n_rhs", ctypes.c_long),
                 ("n_jac", ctypes.c_long), ("model_status", ctypes.c_int), ("t_fail", ctypes.c_double),
                 ("f0", ctypes.POINTER(ctypes.c_double)), ("f0_valid", ctypes.c_int),
-                ("work", ctypes.POINTER(ctypes.c_double)), ("iwork", ctypes.POINTER(ctypes.c_int))]
+                ("work", ctypes.POINTER(ctypes.c_double)), ("iwork", ctypes.POINTER(ctypes.c_int)),
+                ("overshoot", ctypes.c_int), ("t_end", ctypes.c_double), ("cont_valid", ctypes.c_int),
+                ("dense_valid", ctypes.c_int), ("t_a", ctypes.c_double), ("t_prev", ctypes.c_double),
+                ("h_a", ctypes.c_double)]
 
 
 RHS = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double,
@@ -86,13 +89,16 @@ def linear_rhs(A: np.ndarray):
     return RHS(f)
 
 
-def integrate(so, method: str, A: np.ndarray, x0, times, *, rtol, atol, h=0.0, max_step=0.0):
-    """x at ``times`` (the first is the start), one solver call per interval, FSAL carried."""
+def integrate(so, method: str, A: np.ndarray, x0, times, *, rtol, atol, h=0.0, max_step=0.0,
+              overshoot=False):
+    """x at ``times`` (the first is the start), one solver call per interval, FSAL carried
+    (with ``overshoot``: steps pass the times, which are interpolated)."""
     n = A.shape[0]
     work = (ctypes.c_double * so.bg_ode_work_doubles(n))()
     iwork = (ctypes.c_int * n)()
     f0 = (ctypes.c_double * n)()
-    ode = Ode(n=n, rtol=rtol, atol=atol, max_step=max_step, h=h, max_steps=0, work=work, iwork=iwork, f0=f0)
+    ode = Ode(n=n, rtol=rtol, atol=atol, max_step=max_step, h=h, max_steps=0, work=work, iwork=iwork, f0=f0,
+              overshoot=int(overshoot), t_end=math.inf)
     x = (ctypes.c_double * n)(*x0)
     rhs = linear_rhs(A)
     out = [np.array(x0, float)]
@@ -133,6 +139,25 @@ def test_dop853_is_cheaper_than_dopri5_at_tight_tolerance(solvers):
         assert np.max(np.abs(xs - exact)) < 1e-7
         evals[method] = ode.n_rhs
     assert evals["bg_ode_dop853"] < 0.6 * evals["bg_ode_dopri5"], evals
+
+
+@pytest.mark.parametrize("method", ["bg_ode_dopri5", "bg_ode_dop853"])
+def test_stepping_past_output_points_interpolates_accurately(solvers, method):
+    """overshoot: steps longer than the output interval, x at the outputs from the dense output
+    (order 4 for DOPRI5, 7 for DOP853), against expm to a bound set by the tolerance."""
+    A = oscillator(omega=2.0, zeta=0.05)
+    x0 = [0.3, 1.0]
+    times = np.linspace(0.0, 6.0, 601)  # outputs every 10 ms
+    exact = np.array([expm(A * t) @ x0 for t in times])
+    rtol = 1e-8
+    plain, ode_plain = integrate(solvers, method, A, x0, times, rtol=rtol, atol=1e-12)
+    past, ode_past = integrate(solvers, method, A, x0, times, rtol=rtol, atol=1e-12, overshoot=True)
+    scale = np.max(np.abs(exact))
+    for xs in (plain, past):
+        assert np.max(np.abs(xs - exact)) / scale < 300 * rtol
+    # the steps are set by the tolerance alone: far fewer than one per output
+    assert ode_past.n_accepted < len(times) // 3 < ode_plain.n_accepted
+    assert ode_past.n_rhs < ode_plain.n_rhs / 3
 
 
 @pytest.mark.parametrize("method,order", [("bg_ode_dop853", 8), ("bg_ode_dopri5", 5)])

@@ -271,9 +271,14 @@ static fmi2Status update_outputs(Inst *c, const char *fn)
     return fmi2OK;
 }
 
-/* anything that changes t, x, u or p also drops the derivative that the
- * Co-Simulation solver carried over from the end of the last step */
-static void invalidate(Inst *c) { c->dx_valid = c->y_valid = 0; c->ode.f0_valid = 0; }
+/* anything that changes t, x, u or p also drops what the Co-Simulation
+ * solver carried over from the last step: the derivative at its end (FSAL)
+ * and its continuation past the communication point */
+static void invalidate(Inst *c)
+{
+    c->dx_valid = c->y_valid = 0;
+    c->ode.f0_valid = c->ode.cont_valid = 0;
+}
 
 /* callbacks for the integrators: inputs and parameters are held constant */
 static int ode_rhs(void *ctx, double t, const double *x, double *dx)
@@ -741,6 +746,7 @@ fmi2Status fmi2SetInteger(fmi2Component comp, const fmi2ValueReference vr[], siz
         if (integer_kind(vr[i]) == V_SOLVER && c->solver != value[i]) {
             c->solver = value[i];
             c->h = 0.0;
+            c->ode.f0_valid = c->ode.cont_valid = 0;
         }
     }
     return fmi2OK;
@@ -816,6 +822,9 @@ fmi2Status fmi2GetFMUstate(fmi2Component comp, fmi2FMUstate *FMUstate)
     }
     pack(c, s->data);
     *FMUstate = s;
+    /* the solver's continuation past t is not part of the state: drop it here
+     * too, so that this instance and one restored from the state go on alike */
+    c->ode.f0_valid = c->ode.cont_valid = 0;
     return fmi2OK;
 }
 
@@ -1188,7 +1197,7 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint,
                   c->stop_time);
         return fmi2Error;
     }
-    if (c->t != t0) c->ode.f0_valid = 0;  /* the carried f(t, x) was for c->t */
+    if (c->t != t0) c->ode.f0_valid = c->ode.cont_valid = 0;  /* they were for c->t */
     c->t = t0;
     if (h == 0.0) {
         c->last_step_status = fmi2OK;
@@ -1202,6 +1211,10 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint,
     s->h = c->h;
     s->max_steps = 0;
     s->model_status = 0;
+    /* step past t1 (x(t1) from the dense output) while the inputs stay as they
+     * were: when the last step was cut short by a change, end this one on t1 */
+    s->overshoot = c->solver != BG_ODE_RODAS4 && (s->cont_valid || c->n_steps == 0);
+    s->t_end = c->stop_defined ? c->stop_time : HUGE_VAL;
     long accepted_before = s->n_accepted;
     int rc = c->solver == BG_ODE_RODAS4 ? bg_ode_rodas4(s, ode_rhs, ode_jac, c, t0, t1, c->xs)
            : c->solver == BG_ODE_DOP853 ? bg_ode_dop853(s, ode_rhs, c, t0, t1, c->xs)
@@ -1215,14 +1228,17 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint,
                   s->t_fail, t0, t1, bg_ode_strerror(rc), *detail ? ": " : "", detail);
         c->last_step_status = fmi2Error;
         c->mode = M_ERROR;
+        s->f0_valid = s->cont_valid = 0;
         return fmi2Error;
     }
     memcpy(c->x, c->xs, sizeof(double) * BG_FMU_NX);
     c->t = t1; /* exactly the communication point */
     c->h = s->h;
-    int f0_valid = s->f0_valid;  /* f(t1, x(t1)) with these u and p: kept for the next step */
+    /* the continuation (and f at its point) with these u and p: kept for the next step */
+    int f0_valid = s->f0_valid, cont_valid = s->cont_valid;
     invalidate(c);
     s->f0_valid = f0_valid;
+    s->cont_valid = cont_valid;
     if (update_outputs(c, "fmi2DoStep") != fmi2OK) {
         c->last_step_status = fmi2Error;
         return fmi2Error;

@@ -15,7 +15,7 @@
 size_t bg_ode_work_doubles(int n)
 {
     size_t m = (size_t)(n > 0 ? n : 1);
-    return 16 * m + 2 * m * m + 8;
+    return 27 * m + 2 * m * m + 8;
 }
 
 const char *bg_ode_strerror(int code)
@@ -119,6 +119,38 @@ static const double
     dp_e1 = 71.0 / 57600.0, dp_e3 = -71.0 / 16695.0, dp_e4 = 71.0 / 1920.0,
     dp_e5 = -17253.0 / 339200.0, dp_e6 = 22.0 / 525.0, dp_e7 = -1.0 / 40.0;
 
+/* dense output of Dormand-Prince 5(4) (Hairer's CONTD5): 4th order in theta */
+static const double
+    dp_d1 = -12715105075.0 / 11282082432.0, dp_d3 = 87487479700.0 / 32700410799.0,
+    dp_d4 = -10690763975.0 / 1880347072.0, dp_d5 = 701980252875.0 / 199316789632.0,
+    dp_d6 = -1453857185.0 / 822651844.0, dp_d7 = 69997945.0 / 29380423.0;
+
+/* The continuation kept between calls (see bg_solvers.h): the integrator's
+ * point (t_a, xa) and f0 = f(t_a, xa), the last step [t_prev, t_a] and its
+ * dense-output coefficients. */
+static double *cont_x(const bg_ode *s) { return s->work + 18 * s->n + 2 * s->n * s->n; }
+static double *cont_dense(const bg_ode *s) { return cont_x(s) + s->n; }
+
+/* Does a call from t0 continue the last one?  Then x(t0) is on its last step. */
+static int continues(const bg_ode *s, double t0)
+{
+    return s->cont_valid && s->f0 != NULL && s->f0_valid && s->t_prev <= t0 && t0 <= s->t_a;
+}
+
+static void dense5_eval(const bg_ode *s, double t, double *x)
+{
+    const int n = s->n;
+    const double *r = cont_dense(s);
+    double th = (t - s->t_prev) / s->h_a, th1 = 1.0 - th;
+    for (int i = 0; i < n; ++i)
+        x[i] = r[i] + th * (r[n + i] + th1 * (r[2 * n + i] + th * (r[3 * n + i]
+                                                                  + th1 * r[4 * n + i])));
+}
+
+/* the last call's end: x(t1) = xa when the integrator stopped on t1, else
+ * interpolated; the continuation is then valid */
+static void finish(bg_ode *s, double t1, double *x, int order8);
+
 int bg_ode_dopri5(bg_ode *s, bg_ode_rhs f, void *ctx,
                   double t0, double t1, double *x)
 {
@@ -128,24 +160,32 @@ int bg_ode_dopri5(bg_ode *s, bg_ode_rhs f, void *ctx,
     double *k1 = w, *k2 = w + n, *k3 = w + 2 * n, *k4 = w + 3 * n,
            *k5 = w + 4 * n, *k6 = w + 5 * n, *k7 = w + 6 * n,
            *y = w + 7 * n, *xn = w + 8 * n, *err = w + 9 * n;
+    double *xa = cont_x(s), *r = cont_dense(s);
     long max_steps = s->max_steps > 0 ? s->max_steps : BG_ODE_DEFAULT_MAX_STEPS;
-    double hmax = t1 - t0;
+    /* where a step may end: exactly t1, or (overshoot) anywhere up to t_end */
+    double t_stop = s->overshoot ? fmax(t1, s->t_end) : t1;
+    double hmax = s->overshoot ? t_stop - t0 : t1 - t0;
     if (s->max_step > 0.0 && s->max_step < hmax) hmax = s->max_step;
 
-    int rc, reuse = s->f0 != NULL && s->f0_valid;
-    s->f0_valid = 0;
-    if (reuse) {
+    int rc;
+    double t;
+    if (continues(s, t0) && (t1 > s->t_a || s->dense_valid)) {
+        t = s->t_a;
         memcpy(k1, s->f0, (size_t)n * sizeof(double));
+        if (t1 <= t) { finish(s, t1, x, 0); return BG_ODE_OK; }
     } else {
+        t = t0;
+        memcpy(xa, x, (size_t)n * sizeof(double));
         s->n_rhs++;
-        rc = classify(s, f(ctx, t0, x, k1), t0, 1);
+        s->cont_valid = s->f0_valid = 0;
+        rc = classify(s, f(ctx, t0, xa, k1), t0, 1);
         if (rc) return rc;
         if (!all_finite(n, k1)) { s->t_fail = t0; return BG_ODE_NONFINITE; }
     }
+    s->cont_valid = s->f0_valid = s->dense_valid = 0;
 
-    double h = s->h > 0.0 ? s->h : initial_step(s, f, ctx, t0, x, k1, hmax, 5, y, k2);
+    double h = s->h > 0.0 ? s->h : initial_step(s, f, ctx, t, xa, k1, hmax, 5, y, k2);
     h = fmin(h, hmax);
-    double t = t0;
     int rejected = 0, soft = 0;
     long steps = 0;
 
@@ -153,13 +193,13 @@ int bg_ode_dopri5(bg_ode *s, bg_ode_rhs f, void *ctx,
         if (steps++ >= max_steps) { s->t_fail = t; return BG_ODE_TOO_MANY_STEPS; }
         int last = 0;
         double hprop = h;
-        if (t + 1.01 * h >= t1) { h = t1 - t; last = 1; }
+        if (t + 1.01 * h >= t_stop) { h = t_stop - t; last = 1; }
         if (step_too_small(t, h) && !last) { s->t_fail = t; return BG_ODE_STEP_TOO_SMALL; }
 
         int bad = 0;
 #define DP_STAGE(KOUT, TT, EXPR)                                            \
         if (!bad) {                                                         \
-            for (int i = 0; i < n; ++i) y[i] = x[i] + h * (EXPR);           \
+            for (int i = 0; i < n; ++i) y[i] = xa[i] + h * (EXPR);          \
             s->n_rhs++;                                                     \
             int r_ = f(ctx, (TT), y, KOUT);                                 \
             if (r_ != 0) { rc = classify(s, r_, (TT), 0); if (rc) return rc; bad = 1; } \
@@ -173,19 +213,20 @@ int bg_ode_dopri5(bg_ode *s, bg_ode_rhs f, void *ctx,
                             + dp_a64 * k4[i] + dp_a65 * k5[i])
 #undef DP_STAGE
         double en = HUGE_VAL;
+        double tn = last ? t_stop : t + h;
         if (!bad) {
             for (int i = 0; i < n; ++i)
-                xn[i] = x[i] + h * (dp_a71 * k1[i] + dp_a73 * k3[i] + dp_a74 * k4[i]
-                                    + dp_a75 * k5[i] + dp_a76 * k6[i]);
+                xn[i] = xa[i] + h * (dp_a71 * k1[i] + dp_a73 * k3[i] + dp_a74 * k4[i]
+                                     + dp_a75 * k5[i] + dp_a76 * k6[i]);
             s->n_rhs++;
-            int r_ = f(ctx, last ? t1 : t + h, xn, k7);
-            if (r_ != 0) { rc = classify(s, r_, t + h, 0); if (rc) return rc; bad = 1; }
+            int r_ = f(ctx, tn, xn, k7);
+            if (r_ != 0) { rc = classify(s, r_, tn, 0); if (rc) return rc; bad = 1; }
         }
         if (!bad) {
             for (int i = 0; i < n; ++i)
                 err[i] = h * (dp_e1 * k1[i] + dp_e3 * k3[i] + dp_e4 * k4[i]
                               + dp_e5 * k5[i] + dp_e6 * k6[i] + dp_e7 * k7[i]);
-            en = error_norm(s, err, x, xn);
+            en = error_norm(s, err, xa, xn);
             if (!all_finite(n, xn) || !all_finite(n, k7)) en = HUGE_VAL;
         }
 
@@ -196,20 +237,36 @@ int bg_ode_dopri5(bg_ode *s, bg_ode_rhs f, void *ctx,
             fac = fmin(10.0, fmax(0.2, fac));
             if (rejected) fac = fmin(fac, 1.0);
             double hnew = h * fac;
-            memcpy(x, xn, (size_t)n * sizeof(double));
+            if (tn > t1) {  /* the step passes t1: its dense output gives x(t1) */
+                for (int i = 0; i < n; ++i) {
+                    double dy = xn[i] - xa[i], bspl = h * k1[i] - dy;
+                    r[i] = xa[i];
+                    r[n + i] = dy;
+                    r[2 * n + i] = bspl;
+                    r[3 * n + i] = dy - h * k7[i] - bspl;
+                    r[4 * n + i] = h * (dp_d1 * k1[i] + dp_d3 * k3[i] + dp_d4 * k4[i]
+                                        + dp_d5 * k5[i] + dp_d6 * k6[i] + dp_d7 * k7[i]);
+                }
+                s->dense_valid = 1;
+            }
+            memcpy(xa, xn, (size_t)n * sizeof(double));
             double *tmp = k1; k1 = k7; k7 = tmp;  /* FSAL */
             rejected = 0;
-            if (last) {
-                /* a shortened final step says little about the next one */
-                s->h = fmax(hnew, fmin(hprop, hmax));
+            if (tn >= t1) {
+                s->t_prev = t;
+                s->t_a = tn;
+                s->h_a = tn - t;
+                /* a step shortened to end on t1 says little about the next one */
+                s->h = (last && !s->overshoot) ? fmax(hnew, fmin(hprop, hmax)) : hnew;
                 if (s->max_step > 0.0) s->h = fmin(s->h, s->max_step);
-                if (s->f0 != NULL) {  /* k1 = f(t1, x(t1)) after the FSAL swap */
+                if (s->f0 != NULL) {
                     memcpy(s->f0, k1, (size_t)n * sizeof(double));
                     s->f0_valid = 1;
                 }
+                finish(s, t1, x, 0);
                 return BG_ODE_OK;
             }
-            t += h;
+            t = tn;
             h = fmin(hnew, hmax);
         } else {
             s->n_rejected++;
@@ -231,8 +288,10 @@ int bg_ode_dopri5(bg_ode *s, bg_ode_rhs f, void *ctx,
  * new point is the first stage of the next step (FSAL).  Error estimate of
  * dop853.f: a 5th-order estimate err5 corrected by a 3rd-order one err3,
  *   err = h * |err5|^2 / sqrt(n * (|err5|^2 + 0.01 |err3|^2)),
- * both norms scaled by atol + rtol*max(|x0_i|, |x1_i|).  The coefficients are
- * the published ones (as printed in dop853.f), to double precision.
+ * both norms scaled by atol + rtol*max(|x0_i|, |x1_i|).  Dense output of
+ * order 7 from three more evaluations, only for a step that passes t1.  The
+ * coefficients are the published ones (as printed in dop853.f), to double
+ * precision.
  * ---------------------------------------------------------------------- */
 static const double d8_c[12] = {0.0, 0.05260015195876773, 0.0789002279381516, 0.1183503419072274, 0.2816496580927726, 0.3333333333333333, 0.25, 0.3076923076923077, 0.6512820512820513, 0.6, 0.8571428571428571, 1.0};
 /* stage matrix: row i holds a_ij, j < i */
@@ -253,6 +312,42 @@ static const double d8_a[12][12] = {
 static const double d8_b[12] = {0.054293734116568765, 0.0, 0.0, 0.0, 0.0, 4.450312892752409, 1.8915178993145003, -5.801203960010585, 0.3111643669578199, -0.1521609496625161, 0.20136540080403034, 0.04471061572777259};
 static const double d8_e5[12] = {0.01312004499419488, 0.0, 0.0, 0.0, 0.0, -1.2251564463762044, -0.4957589496572502, 1.6643771824549864, -0.35032884874997366, 0.3341791187130175, 0.08192320648511571, -0.022355307863886294};
 static const double d8_e3[12] = {-0.18980075407240762, 0.0, 0.0, 0.0, 0.0, 4.450312892752409, 1.8915178993145003, -5.801203960010585, -0.4226823213237919, -0.1521609496625161, 0.20136540080403034, 0.02265179219836082};
+/* extra stages of the continuous extension (rows 13-15 of the extended tableau) */
+static const double d8_cx[3] = {0.1, 0.2, 0.7777777777777778};
+static const double d8_ax[3][16] = {
+    {0.056167502283047954, 0.0, 0.0, 0.0, 0.0, 0.0, 0.25350021021662483, -0.2462390374708025, -0.12419142326381637, 0.15329179827876568, 0.00820105229563469, 0.007567897660545699, -0.008298, 0.0, 0.0, 0.0},
+    {0.03183464816350214, 0.0, 0.0, 0.0, 0.0, 0.028300909672366776, 0.053541988307438566, -0.05492374857139099, 0.0, 0.0, -0.00010834732869724932, 0.0003825710908356584, -0.00034046500868740456, 0.1413124436746325, 0.0, 0.0},
+    {-0.42889630158379194, 0.0, 0.0, 0.0, 0.0, -4.697621415361164, 7.683421196062599, 4.06898981839711, 0.3567271874552811, 0.0, 0.0, 0.0, -0.0013990241651590145, 2.9475147891527724, -9.15095847217987, 0.0},
+};
+static const double d8_d[4][16] = {
+    {-8.428938276109013, 0.0, 0.0, 0.0, 0.0, 0.5667149535193777, -3.0689499459498917, 2.38466765651207, 2.117034582445028, -0.871391583777973, 2.2404374302607883, 0.6315787787694688, -0.08899033645133331, 18.148505520854727, -9.194632392478356, -4.436036387594894},
+    {10.427508642579134, 0.0, 0.0, 0.0, 0.0, 242.28349177525817, 165.20045171727028, -374.5467547226902, -22.113666853125306, 7.733432668472264, -30.674084731089398, -9.332130526430229, 15.697238121770845, -31.139403219565178, -9.35292435884448, 35.81684148639408},
+    {19.985053242002433, 0.0, 0.0, 0.0, 0.0, -387.0373087493518, -189.17813819516758, 527.8081592054236, -11.57390253995963, 6.8812326946963, -1.0006050966910838, 0.7777137798053443, -2.778205752353508, -60.19669523126412, 84.32040550667716, 11.99229113618279},
+    {-25.69393346270375, 0.0, 0.0, 0.0, 0.0, -154.18974869023643, -231.5293791760455, 357.6391179106141, 93.40532418362432, -37.45832313645163, 104.0996495089623, 29.8402934266605, -43.53345659001114, 96.32455395918828, -39.17726167561544, -149.72683625798564},
+};
+
+static void dense8_eval(const bg_ode *s, double t, double *x)
+{
+    const int n = s->n;
+    const double *F = cont_dense(s);  /* F0 .. F6, then x at t_prev */
+    double th = (t - s->t_prev) / s->h_a, th1 = 1.0 - th;
+    for (int i = 0; i < n; ++i) {
+        double v = 0.0;
+        for (int j = 6; j >= 0; --j) {
+            v += F[j * n + i];
+            v *= ((6 - j) % 2 == 0) ? th : th1;
+        }
+        x[i] = F[7 * n + i] + v;
+    }
+}
+
+static void finish(bg_ode *s, double t1, double *x, int order8)
+{
+    if (t1 == s->t_a) memcpy(x, cont_x(s), (size_t)s->n * sizeof(double));
+    else if (order8) dense8_eval(s, t1, x);
+    else dense5_eval(s, t1, x);
+    s->cont_valid = 1;
+}
 
 int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
                   double t0, double t1, double *x)
@@ -260,27 +355,34 @@ int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
     const int n = s->n;
     if (n <= 0 || !(t1 > t0)) return BG_ODE_OK;
     double *w = s->work;
-    double *k[13];
-    for (int i = 0; i < 13; ++i) k[i] = w + i * n;
-    double *y = w + 13 * n, *xn = w + 14 * n;
+    double *k[16];
+    for (int i = 0; i < 16; ++i) k[i] = w + i * n;
+    double *y = w + 16 * n, *xn = w + 17 * n;
+    double *xa = cont_x(s), *F = cont_dense(s);
     long max_steps = s->max_steps > 0 ? s->max_steps : BG_ODE_DEFAULT_MAX_STEPS;
-    double hmax = t1 - t0;
+    double t_stop = s->overshoot ? fmax(t1, s->t_end) : t1;
+    double hmax = s->overshoot ? t_stop - t0 : t1 - t0;
     if (s->max_step > 0.0 && s->max_step < hmax) hmax = s->max_step;
 
-    int rc, reuse = s->f0 != NULL && s->f0_valid;
-    s->f0_valid = 0;
-    if (reuse) {
+    int rc;
+    double t;
+    if (continues(s, t0) && (t1 > s->t_a || s->dense_valid)) {
+        t = s->t_a;
         memcpy(k[0], s->f0, (size_t)n * sizeof(double));
+        if (t1 <= t) { finish(s, t1, x, 1); return BG_ODE_OK; }
     } else {
+        t = t0;
+        memcpy(xa, x, (size_t)n * sizeof(double));
         s->n_rhs++;
-        rc = classify(s, f(ctx, t0, x, k[0]), t0, 1);
+        s->cont_valid = s->f0_valid = 0;
+        rc = classify(s, f(ctx, t0, xa, k[0]), t0, 1);
         if (rc) return rc;
         if (!all_finite(n, k[0])) { s->t_fail = t0; return BG_ODE_NONFINITE; }
     }
+    s->cont_valid = s->f0_valid = s->dense_valid = 0;
 
-    double h = s->h > 0.0 ? s->h : initial_step(s, f, ctx, t0, x, k[0], hmax, 8, y, k[1]);
+    double h = s->h > 0.0 ? s->h : initial_step(s, f, ctx, t, xa, k[0], hmax, 8, y, k[1]);
     h = fmin(h, hmax);
-    double t = t0;
     int rejected = 0, soft = 0;
     long steps = 0;
 
@@ -288,8 +390,9 @@ int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
         if (steps++ >= max_steps) { s->t_fail = t; return BG_ODE_TOO_MANY_STEPS; }
         int last = 0;
         double hprop = h;
-        if (t + 1.01 * h >= t1) { h = t1 - t; last = 1; }
+        if (t + 1.01 * h >= t_stop) { h = t_stop - t; last = 1; }
         if (step_too_small(t, h) && !last) { s->t_fail = t; return BG_ODE_STEP_TOO_SMALL; }
+        double tn = last ? t_stop : t + h;
 
         int bad = 0;
         for (int st = 1; st < 12 && !bad; ++st) {
@@ -297,9 +400,9 @@ int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
             for (int i = 0; i < n; ++i) {
                 double acc = 0.0;
                 for (int j = 0; j < st; ++j) acc += a[j] * k[j][i];
-                y[i] = x[i] + h * acc;
+                y[i] = xa[i] + h * acc;
             }
-            double ts = (st == 11 && last) ? t1 : t + d8_c[st] * h;
+            double ts = st == 11 ? tn : t + d8_c[st] * h;
             s->n_rhs++;
             int r_ = f(ctx, ts, y, k[st]);
             if (r_ != 0) { rc = classify(s, r_, ts, 0); if (rc) return rc; bad = 1; }
@@ -314,8 +417,8 @@ int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
                     a5 += d8_e5[j] * k[j][i];
                     a3 += d8_e3[j] * k[j][i];
                 }
-                xn[i] = x[i] + h * acc;
-                double sc = s->atol + s->rtol * fmax(fabs(x[i]), fabs(xn[i]));
+                xn[i] = xa[i] + h * acc;
+                double sc = s->atol + s->rtol * fmax(fabs(xa[i]), fabs(xn[i]));
                 e5 += (a5 / sc) * (a5 / sc);
                 e3 += (a3 / sc) * (a3 / sc);
             }
@@ -326,7 +429,6 @@ int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
         if (en <= 1.0) {
             /* accepted: the FSAL evaluation at the new point */
             s->n_rhs++;
-            double tn = last ? t1 : t + h;
             int r_ = f(ctx, tn, xn, k[12]);
             if (r_ != 0 || !all_finite(n, k[12])) {
                 rc = classify(s, r_ != 0 ? r_ : BG_ODE_RHS_SOFT, tn, 0);
@@ -342,19 +444,53 @@ int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
             fac = fmin(6.0, fmax(0.333, fac));
             if (rejected) fac = fmin(fac, 1.0);
             double hnew = h * fac;
-            memcpy(x, xn, (size_t)n * sizeof(double));
+            if (tn > t1) {  /* the step passes t1: three more stages for its dense output */
+                for (int e = 0; e < 3; ++e) {
+                    int st = 13 + e;
+                    for (int i = 0; i < n; ++i) {
+                        double acc = 0.0;
+                        for (int j = 0; j < st; ++j) acc += d8_ax[e][j] * k[j][i];
+                        y[i] = xa[i] + h * acc;
+                    }
+                    double ts = t + d8_cx[e] * h;
+                    s->n_rhs++;
+                    int r2 = f(ctx, ts, y, k[st]);
+                    if (r2 != 0 || !all_finite(n, k[st])) {
+                        rc = classify(s, r2 != 0 ? r2 : BG_ODE_RHS_SOFT, ts, 1);
+                        return rc ? rc : BG_ODE_NONFINITE;
+                    }
+                }
+                for (int i = 0; i < n; ++i) {
+                    double dy = xn[i] - xa[i];
+                    F[i] = dy;
+                    F[n + i] = h * k[0][i] - dy;
+                    F[2 * n + i] = 2.0 * dy - h * (k[12][i] + k[0][i]);
+                    for (int m = 0; m < 4; ++m) {
+                        double acc = 0.0;
+                        for (int j = 0; j < 16; ++j) acc += d8_d[m][j] * k[j][i];
+                        F[(3 + m) * n + i] = h * acc;
+                    }
+                    F[7 * n + i] = xa[i];
+                }
+                s->dense_valid = 1;
+            }
+            memcpy(xa, xn, (size_t)n * sizeof(double));
             double *tmp = k[0]; k[0] = k[12]; k[12] = tmp;  /* FSAL */
             rejected = 0;
-            if (last) {
-                s->h = fmax(hnew, fmin(hprop, hmax));
+            if (tn >= t1) {
+                s->t_prev = t;
+                s->t_a = tn;
+                s->h_a = tn - t;
+                s->h = (last && !s->overshoot) ? fmax(hnew, fmin(hprop, hmax)) : hnew;
                 if (s->max_step > 0.0) s->h = fmin(s->h, s->max_step);
                 if (s->f0 != NULL) {
                     memcpy(s->f0, k[0], (size_t)n * sizeof(double));
                     s->f0_valid = 1;
                 }
+                finish(s, t1, x, 1);
                 return BG_ODE_OK;
             }
-            t += h;
+            t = tn;
             h = fmin(hnew, hmax);
         } else {
             s->n_rejected++;
@@ -466,7 +602,7 @@ int bg_ode_rodas4(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
 
     double t = t0, h = s->h;
     int need_point = 1, rejected = 0, soft = 0, rc;
-    s->f0_valid = 0;
+    s->f0_valid = s->cont_valid = s->dense_valid = 0;
     long steps = 0;
 
     for (;;) {

@@ -1,9 +1,11 @@
 /*
  * bg_solvers.h -- the ODE integrators behind fmi2DoStep (Co-Simulation).
  *
- * Two one-step methods with embedded error control, both integrating
- * dx/dt = f(t, x) from t0 to EXACTLY t1 (the last step is shortened or
- * stretched by at most 1 % so that it ends on t1, and t1 itself is returned):
+ * One-step methods with embedded error control integrating dx/dt = f(t, x)
+ * from t0 to t1: either EXACTLY to t1 (the last step is shortened or
+ * stretched by at most 1 % so that it ends on t1, and t1 itself is returned),
+ * or, for the Dormand-Prince methods with `overshoot`, past t1 with x(t1)
+ * from the dense output (see bg_ode below):
  *
  *   bg_ode_dopri5 : Dormand-Prince 5(4), explicit, FSAL (Hairer's DOPRI5
  *                   coefficients and error estimator).
@@ -69,6 +71,21 @@ typedef struct {
     /* workspace, owned by the caller */
     double *work;        /* bg_ode_work_doubles(n) doubles                   */
     int *iwork;          /* n ints                                           */
+    /* Stepping past t1 (the Dormand-Prince methods): with overshoot set, the
+       steps are not shortened to end on t1; x(t1) comes from the dense output
+       of the step that passes t1 (order 4 for DOPRI5, 7 for DOP853), and the
+       integrator's own point (t_a >= t1, kept in work) is the continuation:
+       a call with cont_valid set whose t0 lies on the last step
+       [t_prev, t_a] goes on from there (or only interpolates when t1 <= t_a),
+       ignoring x.  No step ends after max(t1, t_end) (HUGE_VAL: no bound).  The caller
+       clears cont_valid (and f0_valid) whenever t, x, the inputs, the
+       parameters or the tolerances changed in between.  Without overshoot
+       every call ends on t1 exactly (and leaves a continuation at t1). */
+    int overshoot;       /* in                                               */
+    double t_end;        /* in: no step beyond max(t1, t_end), see above     */
+    int cont_valid;      /* in/out                                           */
+    int dense_valid;     /* out: the dense output of the last step is kept   */
+    double t_a, t_prev, h_a;  /* out: the continuation's point, last step  */
 } bg_ode;
 
 size_t bg_ode_work_doubles(int n);

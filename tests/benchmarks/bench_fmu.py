@@ -14,24 +14,33 @@ Run:  python tests/benchmarks/bench_fmu.py [--repeat N]
 
 With ``--robots`` (issue 9) it measures the robots instead:
 ``robots/upper_body.bg`` (16 DOF), ``robots/mobile_manipulator.bg`` (18) and
-``robots/assistant.bg`` (56), exported with ``export_fmu`` (build time: cold =
-an empty object cache, then warm = every object reused), and run with
-``fmpy.simulate_fmu`` for ``--stop`` seconds (default 10; Model Exchange
-``--me-stop``, default 2) with FMPy's defaults otherwise: 500 output points,
-the DefaultExperiment tolerance 1e-8, every output recorded.  Two input sets:
+``robots/assistant.bg`` (56).  Each is exported with ``export_fmu`` in this
+process with an empty object cache (build = wall and CPU time of the export,
+gcc's CPU included, and the number of model C units), unless ``--fmu-dir``
+gives FMUs exported before (``<name>.fmu``).  Each FMU is run with
+``fmpy.simulate_fmu`` in Co-Simulation for ``--stop`` seconds (default 10)
+with FMPy's defaults otherwise (500 output points, the DefaultExperiment
+tolerance 1e-8, every output recorded), once per solver setting of
+``--settings`` (default: Dormand-Prince 5(4) and DOP853 at the default
+tolerance, DOP853 at ``_rtol`` 1e-6).  Input sets (``--cases``):
 
-* ``free``: wheel torques 0.5 N m, every joint torque 0.01 N m.  The arms are
-  not held against gravity, so they fall and swing (chaotically: the final
-  pose depends on the tolerance).
+* ``zero``: the FMU's default inputs: every torque 0, gravity on, all at rest;
+  the arms fall and swing (chaotically: the final pose depends on the tolerance).
+* ``sine``: joint torques 0.2 sin(pi t + 0.3 k) N m (joint k), wheel torques 0,
+  given as a table of 2001 points (FMPy interpolates it and sets the inputs
+  before every communication step, so they change at every step).
+* ``free``: wheel torques 0.5 N m, every joint torque 0.01 N m.
 * ``held``: the joint torques that hold the robot at rest in its initial pose
   (solved from the FMU's own derivatives: der(v) is affine in tau) plus
-  0.01 N m each, wheel torques 0.5 N m: the arms stay near their pose while
-  the platform drives.
+  0.01 N m each, wheel torques 0.5 N m.
 
-Real-time factor = simulated seconds / wall seconds of the whole call
-(extraction, instantiation, FMPy's loop); the CPU time of the process is
-printed beside it, since the machine is shared.  ``--fmu-dir`` reuses FMUs
-exported before (``<name>.fmu``) and skips the builds.
+Real-time factor = simulated seconds / seconds of the run (instantiation,
+FMPy's loop, termination; the FMU is extracted once before), in wall-clock
+and in CPU time of this process (``time.process_time``: the machine is
+shared).  The solver statistics (accepted and rejected steps, evaluations of
+the model's derivatives) come from the FMU's ``logCalls`` message at
+``fmi2Terminate``.  ``--me`` adds a Model Exchange run (FMPy's CVode) of
+``--me-stop`` seconds.
 
 These are measurements, not tests: the machines are shared and noisy.
 """
@@ -116,27 +125,82 @@ def holding_torques(path: str, names: list[str]) -> dict[str, float]:
     return dict(zip(joints, tau))
 
 
-def robot_inputs(path: str, names: list[str], case: str) -> dict[str, float]:
+def robot_inputs(path: str, names: list[str], case: str, stop: float):
+    """The input table of ``case`` (None: the FMU's default inputs)."""
+    if case == "zero":
+        return None
+    if case == "sine":
+        ts = np.linspace(0.0, stop, 2001)
+        cols = [np.zeros_like(ts) if n.startswith("tau_wheel") else 0.2 * np.sin(np.pi * ts + 0.3 * k)
+                for k, n in enumerate(names)]
+        return np.array(list(zip(ts, *cols)), dtype=[("time", float)] + [(n, float) for n in names])
     base = holding_torques(path, names) if case == "held" else {}
-    return {n: 0.5 if n.startswith("tau_wheel") else base.get(n, 0.0) + 0.01 for n in names}
+    values = {n: 0.5 if n.startswith("tau_wheel") else base.get(n, 0.0) + 0.01 for n in names}
+    return inputs(names, [values[n] for n in names], stop)
 
 
-def run_robot(path: str, names: list[str], values: dict[str, float], fmi_type: str, stop: float,
-              start_values=None) -> tuple[float, float, object]:
-    table = inputs(names, [values[n] for n in names], stop)
-    from fmpy import read_model_description
+#: (label, start values) of the Co-Simulation runs
+SETTINGS = {
+    "dopri5": ("CS dopri5, default tol", {"_solver": 0}),
+    "dop853": ("CS DOP853, default tol", {"_solver": 2}),
+    "dop853-1e-6": ("CS DOP853, rtol 1e-6", {"_solver": 2, "_rtol": 1e-6}),
+    "dopri5-1e-6": ("CS dopri5, rtol 1e-6", {"_solver": 0, "_rtol": 1e-6}),
+}
 
-    outs = [v.name for v in read_model_description(path).modelVariables if v.causality == "output"]
-    if fmi_type == "CoSimulation":
-        outs.append("_n_steps")  # accepted internal steps
+
+def run_robot(unzip: str, md, table, fmi_type: str, stop: float, start_values=None):
+    """(wall s, CPU s, solver statistics text, result) of one fmpy run of the extracted FMU."""
+    from fmpy import instantiate_fmu
+
+    outs = [v.name for v in md.modelVariables if v.causality == "output"]
+    messages: list[str] = []
+
+    def logger(_env, _name, _status, _category, message):
+        messages.append(message.decode() if isinstance(message, bytes) else str(message))
+
     w0, c0 = time.perf_counter(), time.process_time()
-    res = simulate_fmu(path, fmi_type=fmi_type, stop_time=stop, input=table, output=outs,
-                       start_values=start_values or {})
-    return time.perf_counter() - w0, time.process_time() - c0, res
+    fmu = instantiate_fmu(unzip, md, fmi_type=fmi_type, logger=logger)
+    res = simulate_fmu(unzip, fmi_type=fmi_type, stop_time=stop, input=table, output=outs,
+                       start_values=start_values or {}, fmu_instance=fmu, model_description=md,
+                       terminate=False)
+    if fmi_type == "CoSimulation":
+        fmu.setDebugLogging(True, ["logCalls"])
+    fmu.terminate()
+    fmu.freeInstance()
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    stats = next((m.split(": ", 1)[1] for m in reversed(messages) if "accepted steps" in m), "")
+    return wall, cpu, stats, res
+
+
+def _export_timed(system, path: str, cache: Path) -> tuple[float, float, int]:
+    """(wall s, CPU s with gcc, model C units) of a cold export."""
+    import os
+    import resource
+    import zipfile
+
+    old = os.environ.get("BONDGRAPH_CACHE_DIR")
+    os.environ["BONDGRAPH_CACHE_DIR"] = str(cache)
+    try:
+        r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        w0, c0 = time.perf_counter(), time.process_time()
+        export_fmu(system, path, overwrite=True)
+        wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+        r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+        cpu += (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
+    finally:
+        if old is None:
+            del os.environ["BONDGRAPH_CACHE_DIR"]
+        else:
+            os.environ["BONDGRAPH_CACHE_DIR"] = old
+    with zipfile.ZipFile(path) as zf:
+        units = sum(1 for n in zf.namelist() if n.startswith("sources/model"))
+    return wall, cpu, units
 
 
 def main_robots(args) -> None:
     import os
+
+    from fmpy import extract, read_model_description
 
     from bondgraph.lang import load_model
 
@@ -147,61 +211,50 @@ def main_robots(args) -> None:
         for name, dof in ROBOTS:
             if args.only and name not in args.only:
                 continue
-            build = ""
+            build = "-"
             if args.fmu_dir:
                 path = str(Path(args.fmu_dir) / f"{name}.fmu")
-                names = None
             else:
                 system = compile_model(load_model(REPO / "robots" / f"{name}.bg"))
                 path = str(Path(tmp) / f"{name}.fmu")
-                old = os.environ.get("BONDGRAPH_CACHE_DIR")
-                os.environ["BONDGRAPH_CACHE_DIR"] = str(Path(tmp) / "cache")
-                try:
-                    times = []
-                    for _ in range(2):  # cold (empty object cache), then warm
-                        w0 = time.perf_counter()
-                        export_fmu(system, path, overwrite=True)
-                        times.append(time.perf_counter() - w0)
-                finally:
-                    if old is None:
-                        del os.environ["BONDGRAPH_CACHE_DIR"]
-                    else:
-                        os.environ["BONDGRAPH_CACHE_DIR"] = old
-                build = f"{times[0]:.1f} / {times[1]:.1f}"
-            from fmpy import read_model_description
-
+                wall, cpu, units = _export_timed(system, path, Path(tmp) / f"cache-{name}")
+                build = f"{wall:.0f} / {cpu:.0f} ({units} units)"
+                print(name, "build wall / CPU (s):", build, flush=True)
             md = read_model_description(path)
+            unzip = extract(path)
             names = [v.name for v in md.modelVariables if v.causality == "input"]
             nx = len(md.derivatives)
             for case in args.cases:
-                values = robot_inputs(path, names, case)
-                figs = []
-                for label, fmi_type, stop, sv in (
-                        ("CS", "CoSimulation", args.stop, None),
-                        ("CS rtol 1e-6", "CoSimulation", args.stop, {"_rtol": 1e-6}),
-                        ("ME", "ModelExchange", args.me_stop, None)):
-                    wall, cpu, res = run_robot(path, names, values, fmi_type, stop, sv)
-                    steps = int(res["_n_steps"][-1]) if "_n_steps" in (res.dtype.names or ()) else None
-                    figs.append((label, round(stop / wall, 3), round(stop / cpu, 3), steps))
-                rows.append((name, dof, nx, build, case, figs))
-                print(name, case, figs, flush=True)
+                table = robot_inputs(path, names, case, args.stop)
+                runs = [(SETTINGS[k][0], "CoSimulation", args.stop, SETTINGS[k][1]) for k in args.settings]
+                if args.me:
+                    runs.append(("ME (CVode, default tol)", "ModelExchange", args.me_stop, None))
+                for label, fmi_type, stop, sv in runs:
+                    wall, cpu, stats, _res = run_robot(unzip, md, table, fmi_type, stop, sv)
+                    rows.append((name, dof, nx, build, case, label, stop / wall, stop / cpu, stats))
+                    print(rows[-1], flush=True)
+                    build = ""
     print()
-    print("| robot | DOF | states | build cold / warm (s) | inputs | "
-          "CS: RTF wall (CPU) | CS rtol 1e-6: RTF wall (CPU) | ME: RTF wall (CPU) |")
-    print("| --- | --- | --- | --- | --- | --- | --- | --- |")
-    for name, dof, nx, build, case, figs in rows:
-        cells = [f"{w:.3g} ({c:.3g})" for _label, w, c, _s in figs]
-        print(f"| {name} | {dof} | {nx} | {build or '-'} | {case} | " + " | ".join(cells) + " |")
+    print("| robot | DOF | states | FMU build wall / CPU (s) | inputs | run | RTF wall | RTF CPU | solver statistics |")
+    print("| --- | --- | --- | --- | --- | --- | --- | --- | --- |")
+    for name, dof, nx, build, case, label, rw, rc, stats in rows:
+        print(f"| {name} | {dof} | {nx} | {build} | {case} | {label} | {rw:.3g} | {rc:.3g} | {stats} |")
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--repeat", type=int, default=3, help="runs per figure, best kept (default 3)")
     ap.add_argument("--robots", action="store_true", help="the robots of issue 9 instead")
-    ap.add_argument("--only", nargs="*", help="with --robots: these robots only (upper_body ...)")
+    ap.add_argument("--only", nargs="*", default=["mobile_manipulator", "assistant"],
+                    help="with --robots: these robots only (default: the 18- and 56-DOF robots; "
+                         "upper_body too)")
     ap.add_argument("--fmu-dir", help="with --robots: use <dir>/<robot>.fmu, do not build")
-    ap.add_argument("--cases", nargs="*", default=["free", "held"], help="with --robots: input sets")
+    ap.add_argument("--cases", nargs="*", default=["zero", "sine"],
+                    help="with --robots: input sets (zero sine free held)")
+    ap.add_argument("--settings", nargs="*", default=["dopri5", "dop853", "dop853-1e-6"],
+                    choices=sorted(SETTINGS), help="with --robots: Co-Simulation solver settings")
     ap.add_argument("--stop", type=float, default=10.0, help="with --robots: CS run [s] (10)")
+    ap.add_argument("--me", action="store_true", help="with --robots: also a Model Exchange run")
     ap.add_argument("--me-stop", type=float, default=2.0, help="with --robots: ME run [s] (2)")
     args = ap.parse_args()
     if args.robots:
