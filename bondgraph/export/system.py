@@ -58,6 +58,10 @@ __all__ = [
 #: Co-Simulation solver names accepted by :func:`export_fmu`.
 SOLVERS = {"dopri5": SOLVER_DORMAND_PRINCE, "rodas4": SOLVER_ROSENBROCK, "dop853": SOLVER_DOP853}
 
+#: Default Co-Simulation solver: DOP853 when the tolerance an importer will use
+#: (the ``DefaultExperiment`` tolerance, else ``rtol``) is below this, else dopri5.
+DOP853_BELOW = 1e-7
+
 #: ``DefaultExperiment`` tolerance written by :func:`export_fmu`: the relative
 #: tolerance an importer uses when its user gives none.  FMPy's CVode (atol =
 #: rtol times each state's nominal) ends up some 10 to 100 times less accurate
@@ -345,7 +349,7 @@ def _parameter_values(system: EquationSystem, params: Mapping[str, float] | None
 
 
 def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | None = None,
-                    model_name: str | None = None, solver: str = "dopri5", rtol: float = 1e-6,
+                    model_name: str | None = None, solver: str | None = None, rtol: float = 1e-6,
                     atol: float = 1e-9, max_step: float = 0.0,
                     nominals: Mapping[str, float] | None = None,
                     tolerance: float | None = DEFAULT_TOLERANCE, stop_time: float | None = None,
@@ -362,7 +366,8 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
         ``modelName`` of the FMU (default ``system.name``); the model
         identifier is made from it.
     solver, rtol, atol, max_step
-        Defaults of the Co-Simulation solver (``"dopri5"`` or ``"rodas4"``),
+        Defaults of the Co-Simulation solver (``"dopri5"``, ``"rodas4"`` or ``"dop853"``;
+        default: ``"dop853"`` when ``tolerance`` (else ``rtol``) is below :data:`DOP853_BELOW`),
         all tunable in the FMU.
     nominals : mapping, optional
         Nominal values by state name (or element name) replacing the
@@ -383,6 +388,9 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
         nominals, or an invalid default experiment.
     """
     experiment = default_experiment(tolerance=tolerance, stop_time=stop_time, step_size=step_size)
+    if solver is None:  # DOP853 pays off at tight tolerances (docs/fmu.md, "Co-Simulation solvers")
+        tight = (tolerance if tolerance is not None else rtol) < DOP853_BELOW
+        solver = "dop853" if tight else "dopri5"
     if solver not in SOLVERS:
         raise ExportError(f"unknown solver {solver!r} (use {' or '.join(map(repr, SOLVERS))})")
     values = _parameter_values(system, params)
@@ -476,7 +484,7 @@ def default_experiment(*, tolerance: float | None = DEFAULT_TOLERANCE,
 
 def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type: str = "both",
                params: Mapping[str, float] | None = None, overwrite: bool = False,
-               progress: Callable[[str], None] | None = None, solver: str = "dopri5",
+               progress: Callable[[str], None] | None = None, solver: str | None = None,
                rtol: float = 1e-6, atol: float = 1e-9, max_step: float = 0.0,
                model_name: str | None = None, sources: bool = True,
                nominals: Mapping[str, float] | None = None,
@@ -499,7 +507,9 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
         Called with a short message before each slow step.
     solver, rtol, atol, max_step
         Defaults of the embedded Co-Simulation solver: ``"dopri5"``
-        (Dormand-Prince 5(4)) or ``"rodas4"`` (stiff Rosenbrock).
+        (Dormand-Prince 5(4)), ``"rodas4"`` (stiff Rosenbrock) or ``"dop853"``
+        (Dormand-Prince 8(5,3)); default ``"dop853"`` when ``tolerance`` (else
+        ``rtol``) is below :data:`DOP853_BELOW` (1e-7), else ``"dopri5"``.
     model_name : str, optional
         ``modelName`` (default ``system.name``).
     sources : bool
