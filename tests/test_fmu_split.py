@@ -10,7 +10,10 @@
   the damped oscillator against ``expm`` (relative 1e-9 at rtol 1e-11), and
   its order: with fixed steps h, 2h, 4h the error falls like h^8 (observed
   order within 7.4-8.6; Dormand-Prince 5(4) gives 5, which shows the check
-  tells them apart); 12 evaluations per step, FSAL.
+  tells them apart); 12 evaluations per step, FSAL.  Stepping past the
+  output points (``overshoot``, x from the dense output) against ``expm``
+  (300 x rtol) with at least 3 times fewer evaluations than ending on each
+  point.
 * The gcc time limit (``$BONDGRAPH_CC_TIMEOUT``) gives a clear ExportError.
 """
 from __future__ import annotations
