@@ -1,13 +1,15 @@
 """FMU export benchmarks: prints a table; record the figures in docs/benchmarks.md.
 
 Run:  python tests/benchmarks/bench_fmu.py [--repeat N]
+      python tests/benchmarks/bench_fmu.py --robots [--only NAME ...] [--fmu-dir DIR] [--stop S]
+             [--cases zero sine free held] [--settings dopri5 dop853 ...] [--me]
 
 * Export time of the DC motor and the finger: ``export_fmu`` from an
   equation system to the ``.fmu`` (description, C generation, gcc -O2,
   loading the binary to check it, zipping), best of N.
 * Simulation speed with FMPy, in simulated seconds per wall-clock second:
   Model Exchange (FMPy's CVode, rtol 1e-6) and Co-Simulation (the embedded
-  Dormand-Prince 5(4) and RODAS4 at rtol 1e-6, atol 1e-9), output every 1 ms.
+  Dormand-Prince 5(4), DOP853 and RODAS4 at rtol 1e-6, atol 1e-9), output every 1 ms.
   The DC motor gets U = 12 V for 1 s; the finger gets constant joint torques
   (2, 1, 0.5, 0.2 mN m) from rest for 0.2 s.  The wall time includes FMPy's
   extraction and instantiation (about 10 ms), as an importer sees it.
@@ -277,6 +279,8 @@ def main() -> None:
             for label, kw in (("ME (CVode)", dict(fmi_type="ModelExchange", relative_tolerance=1e-6)),
                               ("CS DOPRI5", dict(fmi_type="CoSimulation",
                                                  start_values={"_solver": 0, "_rtol": 1e-6, "_atol": 1e-9})),
+                              ("CS DOP853", dict(fmi_type="CoSimulation",
+                                                 start_values={"_solver": 2, "_rtol": 1e-6, "_atol": 1e-9})),
                               ("CS RODAS4", dict(fmi_type="CoSimulation",
                                                  start_values={"_solver": 1, "_rtol": 1e-6, "_atol": 1e-9}))):
                 wall, _ = best(lambda: simulate_fmu(str(path), **common, **kw), args.repeat)
