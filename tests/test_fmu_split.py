@@ -286,3 +286,33 @@ def test_compiler_time_limit_is_a_clear_error(tmp_path, monkeypatch):
     with pytest.raises(ExportError, match="BONDGRAPH_CC_TIMEOUT must be a number"):
         build_fmu(source("oscillator.c"), oscillator_description(), tmp_path / "osc.fmu")
     assert not (tmp_path / "osc.fmu").exists()
+
+
+@needs_gcc
+@pytest.mark.parametrize("solver", [0, 2])
+def test_co_simulation_steps_past_communication_points(tmp_path_factory, solver):
+    """fmi2DoStep goes on from its own point while the input stays, restarts on the change of F at t = 1 s:
+    the oscillator (m q'' + c q' + k q = F) against its analytic solution, with far fewer internal steps
+    than output points."""
+    pytest.importorskip("fmpy")
+    from fmpy import simulate_fmu
+    from test_fmu_runtime import oscillator_description, oscillator_exact, source, step_input
+
+    from bondgraph.export import build_fmu
+
+    path = tmp_path_factory.getbasetemp() / "osc_past.fmu"
+    if not path.exists():
+        build_fmu(source("oscillator.c"), oscillator_description(), path, fmi_type="cs")
+    h, rtol = 1e-3, 1e-9
+    res = simulate_fmu(str(path), fmi_type="CoSimulation", stop_time=3.0, output_interval=h, input=step_input(),
+                       output=["position", "_n_steps"], start_values={"_solver": solver, "_rtol": rtol,
+                                                                        "_atol": 1e-12})
+    t = res["time"]
+    before = t <= 1.0
+    q1, v1 = oscillator_exact(1.0)
+    exact = np.where(before, oscillator_exact(t)[0],
+                     oscillator_exact(t - 1.0, q0=float(q1), v0=float(v1), force=2.0)[0])
+    assert len(t) == 3001
+    # the input is held at 0 up to the communication point t = 1 and is 2 after it
+    assert np.max(np.abs(res["position"] - exact)) < 100 * rtol  # seen: 7e-10 (dopri5), 1.4e-9 (DOP853)
+    assert int(res["_n_steps"][-1]) < 3000 // 3  # seen: 193 and 30 internal steps for 3000 points
