@@ -14,6 +14,10 @@
   output points (``overshoot``, x from the dense output) against ``expm``
   (300 x rtol) with at least 3 times fewer evaluations than ending on each
   point.
+* Co-Simulation steps past the communication points while the input stays
+  and restarts on its change: the oscillator FMU with a step of F at 1 s
+  against the analytic solution (100 x rtol) with fewer than a third as many
+  internal steps as output points.
 * The gcc time limit (``$BONDGRAPH_CC_TIMEOUT``) gives a clear ExportError.
 """
 from __future__ import annotations
