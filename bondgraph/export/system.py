@@ -24,6 +24,7 @@ from typing import TYPE_CHECKING, Callable, Mapping
 
 from ..errors import BondGraphError, Diagnostic, ExportError
 from .description import (
+    SOLVER_DOP853,
     SOLVER_DORMAND_PRINCE,
     SOLVER_ROSENBROCK,
     FmuDependency,
@@ -55,7 +56,11 @@ __all__ = [
 ]
 
 #: Co-Simulation solver names accepted by :func:`export_fmu`.
-SOLVERS = {"dopri5": SOLVER_DORMAND_PRINCE, "rodas4": SOLVER_ROSENBROCK}
+SOLVERS = {"dopri5": SOLVER_DORMAND_PRINCE, "rodas4": SOLVER_ROSENBROCK, "dop853": SOLVER_DOP853}
+
+#: Default Co-Simulation solver: DOP853 when the tolerance an importer will use
+#: (the ``DefaultExperiment`` tolerance, else ``rtol``) is below this, else dopri5.
+DOP853_BELOW = 1e-7
 
 #: ``DefaultExperiment`` tolerance written by :func:`export_fmu`: the relative
 #: tolerance an importer uses when its user gives none.  FMPy's CVode (atol =
@@ -344,7 +349,7 @@ def _parameter_values(system: EquationSystem, params: Mapping[str, float] | None
 
 
 def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | None = None,
-                    model_name: str | None = None, solver: str = "dopri5", rtol: float = 1e-6,
+                    model_name: str | None = None, solver: str | None = None, rtol: float = 1e-6,
                     atol: float = 1e-9, max_step: float = 0.0,
                     nominals: Mapping[str, float] | None = None,
                     tolerance: float | None = DEFAULT_TOLERANCE, stop_time: float | None = None,
@@ -361,7 +366,8 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
         ``modelName`` of the FMU (default ``system.name``); the model
         identifier is made from it.
     solver, rtol, atol, max_step
-        Defaults of the Co-Simulation solver (``"dopri5"`` or ``"rodas4"``),
+        Defaults of the Co-Simulation solver (``"dopri5"``, ``"rodas4"`` or ``"dop853"``;
+        default: ``"dop853"`` when ``tolerance`` (else ``rtol``) is below :data:`DOP853_BELOW`),
         all tunable in the FMU.
     nominals : mapping, optional
         Nominal values by state name (or element name) replacing the
@@ -382,6 +388,9 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
         nominals, or an invalid default experiment.
     """
     experiment = default_experiment(tolerance=tolerance, stop_time=stop_time, step_size=step_size)
+    if solver is None:  # DOP853 pays off at tight tolerances (docs/fmu.md, "Co-Simulation solvers")
+        tight = (tolerance if tolerance is not None else rtol) < DOP853_BELOW
+        solver = "dop853" if tight else "dopri5"
     if solver not in SOLVERS:
         raise ExportError(f"unknown solver {solver!r} (use {' or '.join(map(repr, SOLVERS))})")
     values = _parameter_values(system, params)
@@ -475,7 +484,7 @@ def default_experiment(*, tolerance: float | None = DEFAULT_TOLERANCE,
 
 def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type: str = "both",
                params: Mapping[str, float] | None = None, overwrite: bool = False,
-               progress: Callable[[str], None] | None = None, solver: str = "dopri5",
+               progress: Callable[[str], None] | None = None, solver: str | None = None,
                rtol: float = 1e-6, atol: float = 1e-9, max_step: float = 0.0,
                model_name: str | None = None, sources: bool = True,
                nominals: Mapping[str, float] | None = None,
@@ -498,7 +507,9 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
         Called with a short message before each slow step.
     solver, rtol, atol, max_step
         Defaults of the embedded Co-Simulation solver: ``"dopri5"``
-        (Dormand-Prince 5(4)) or ``"rodas4"`` (stiff Rosenbrock).
+        (Dormand-Prince 5(4)), ``"rodas4"`` (stiff Rosenbrock) or ``"dop853"``
+        (Dormand-Prince 8(5,3)); default ``"dop853"`` when ``tolerance`` (else
+        ``rtol``) is below :data:`DOP853_BELOW` (1e-7), else ``"dopri5"``.
     model_name : str, optional
         ``modelName`` (default ``system.name``).
     sources : bool
@@ -528,7 +539,7 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
         ``overwrite``, C that cannot be generated, missing gcc or FMPy, a
         compile error.
     """
-    from ..codegen.c import _want_symbolic_jacobian, generate_c
+    from ..codegen.c import _count_statements, _want_symbolic_jacobian, generate_c
 
     say = progress or (lambda _msg: None)
     out = Path(out_path)
@@ -552,7 +563,7 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
         raise ExportError(f"cannot generate C for model '{system.name}'",
                           diagnostics=exc.diagnostics) from None
     return build_fmu(source, desc, out, fmi_type=fmi_type, sources=sources,
-                     overwrite=overwrite, progress=progress)
+                     overwrite=overwrite, progress=progress, n_statements=_count_statements(system))
 
 
 def export_file(path: str | os.PathLike, out_path: str | os.PathLike, *,

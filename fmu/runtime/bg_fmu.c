@@ -5,7 +5,7 @@
  * Takes in: a generated model C file that implements bg_model.h, and the
  * generated bg_fmu_config.h (GUID, sizes, start values, value references).
  * Gives: every fmi2* function of FMI 2.0.  Co-Simulation integrates with the
- * embedded solvers of bg_solvers.c (Dormand-Prince 5(4) or RODAS4).
+ * embedded solvers of bg_solvers.c (Dormand-Prince 5(4), DOP853 or RODAS4).
  *
  * Value references use one numbering for all types (see bg_fmu_config.h and
  * docs/fmu.md):  states, der(states), inputs, outputs, parameters, then the
@@ -140,7 +140,7 @@ static const char *check_packed(const double *d, fmi2Type type)
     for (size_t i = 0; i < state_doubles(); ++i)
         if (!isfinite(d[i])) return "it contains a non-finite number";
     if (!valid_mode(d[S_MODE], type)) return "the FMI state is not valid for this instance";
-    if (d[S_SOLVER] != BG_ODE_DOPRI5 && d[S_SOLVER] != BG_ODE_RODAS4)
+    if (d[S_SOLVER] != BG_ODE_DOPRI5 && d[S_SOLVER] != BG_ODE_RODAS4 && d[S_SOLVER] != BG_ODE_DOP853)
         return "the solver setting is not valid";
     if (!(d[S_RTOL] > 0.0) || !(d[S_ATOL] > 0.0) || d[S_MAX_STEP] < 0.0 || d[S_H] < 0.0)
         return "a solver tolerance or step size is out of range";
@@ -271,9 +271,14 @@ static fmi2Status update_outputs(Inst *c, const char *fn)
     return fmi2OK;
 }
 
-/* anything that changes t, x, u or p also drops the derivative that the
- * Co-Simulation solver carried over from the end of the last step */
-static void invalidate(Inst *c) { c->dx_valid = c->y_valid = 0; c->ode.f0_valid = 0; }
+/* anything that changes t, x, u or p also drops what the Co-Simulation
+ * solver carried over from the last step: the derivative at its end (FSAL)
+ * and its continuation past the communication point */
+static void invalidate(Inst *c)
+{
+    c->dx_valid = c->y_valid = 0;
+    c->ode.f0_valid = c->ode.cont_valid = 0;
+}
 
 /* callbacks for the integrators: inputs and parameters are held constant */
 static int ode_rhs(void *ctx, double t, const double *x, double *dx)
@@ -730,8 +735,8 @@ fmi2Status fmi2SetInteger(fmi2Component comp, const fmi2ValueReference vr[], siz
         else if (kind == V_N_STEPS) why = "(_n_steps) is computed and cannot be set";
         else if (!(c->mode & (M_INSTANTIATED | M_INIT | M_EVENT | M_STEP_COMPLETE)))
             why = "is a tunable parameter: it cannot be changed in this state";
-        else if (value[i] != BG_ODE_DOPRI5 && value[i] != BG_ODE_RODAS4)
-            why = "(_solver) must be 0 (Dormand-Prince 5(4)) or 1 (RODAS4, stiff)";
+        else if (value[i] != BG_ODE_DOPRI5 && value[i] != BG_ODE_RODAS4 && value[i] != BG_ODE_DOP853)
+            why = "(_solver) must be 0 (Dormand-Prince 5(4)), 1 (RODAS4, stiff) or 2 (DOP853, order 8)";
         if (why) {
             log_error(c, "fmi2SetInteger: value reference %u %s", (unsigned)vr[i], why);
             return fmi2Error;
@@ -741,6 +746,7 @@ fmi2Status fmi2SetInteger(fmi2Component comp, const fmi2ValueReference vr[], siz
         if (integer_kind(vr[i]) == V_SOLVER && c->solver != value[i]) {
             c->solver = value[i];
             c->h = 0.0;
+            c->ode.f0_valid = c->ode.cont_valid = 0;
         }
     }
     return fmi2OK;
@@ -816,6 +822,9 @@ fmi2Status fmi2GetFMUstate(fmi2Component comp, fmi2FMUstate *FMUstate)
     }
     pack(c, s->data);
     *FMUstate = s;
+    /* the solver's continuation past t is not part of the state: drop it here
+     * too, so that this instance and one restored from the state go on alike */
+    c->ode.f0_valid = c->ode.cont_valid = 0;
     return fmi2OK;
 }
 
@@ -1188,7 +1197,7 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint,
                   c->stop_time);
         return fmi2Error;
     }
-    if (c->t != t0) c->ode.f0_valid = 0;  /* the carried f(t, x) was for c->t */
+    if (c->t != t0) c->ode.f0_valid = c->ode.cont_valid = 0;  /* they were for c->t */
     c->t = t0;
     if (h == 0.0) {
         c->last_step_status = fmi2OK;
@@ -1202,25 +1211,34 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint,
     s->h = c->h;
     s->max_steps = 0;
     s->model_status = 0;
+    /* step past t1 (x(t1) from the dense output) while the inputs stay as they
+     * were: when the last step was cut short by a change, end this one on t1 */
+    s->overshoot = c->solver != BG_ODE_RODAS4 && (s->cont_valid || c->n_steps == 0);
+    s->t_end = c->stop_defined ? c->stop_time : HUGE_VAL;
     long accepted_before = s->n_accepted;
     int rc = c->solver == BG_ODE_RODAS4 ? bg_ode_rodas4(s, ode_rhs, ode_jac, c, t0, t1, c->xs)
+           : c->solver == BG_ODE_DOP853 ? bg_ode_dop853(s, ode_rhs, c, t0, t1, c->xs)
                                         : bg_ode_dopri5(s, ode_rhs, c, t0, t1, c->xs);
     c->n_steps += s->n_accepted - accepted_before;
     if (rc != BG_ODE_OK) {
         const char *detail = (rc == BG_ODE_MODEL_ERROR) ? model_error_text(s->model_status) : "";
         log_error(c, "fmi2DoStep: %s solver failed at t=%.17g in the step from %.17g to %.17g: "
-                  "%s%s%s", c->solver == BG_ODE_RODAS4 ? "RODAS4" : "Dormand-Prince",
+                  "%s%s%s", c->solver == BG_ODE_RODAS4 ? "RODAS4"
+                  : c->solver == BG_ODE_DOP853 ? "DOP853" : "Dormand-Prince 5(4)",
                   s->t_fail, t0, t1, bg_ode_strerror(rc), *detail ? ": " : "", detail);
         c->last_step_status = fmi2Error;
         c->mode = M_ERROR;
+        s->f0_valid = s->cont_valid = 0;
         return fmi2Error;
     }
     memcpy(c->x, c->xs, sizeof(double) * BG_FMU_NX);
     c->t = t1; /* exactly the communication point */
     c->h = s->h;
-    int f0_valid = s->f0_valid;  /* f(t1, x(t1)) with these u and p: kept for the next step */
+    /* the continuation (and f at its point) with these u and p: kept for the next step */
+    int f0_valid = s->f0_valid, cont_valid = s->cont_valid;
     invalidate(c);
     s->f0_valid = f0_valid;
+    s->cont_valid = cont_valid;
     if (update_outputs(c, "fmi2DoStep") != fmi2OK) {
         c->last_step_status = fmi2Error;
         return fmi2Error;

@@ -1,12 +1,17 @@
 /*
  * bg_solvers.h -- the ODE integrators behind fmi2DoStep (Co-Simulation).
  *
- * Two one-step methods with embedded error control, both integrating
- * dx/dt = f(t, x) from t0 to EXACTLY t1 (the last step is shortened or
- * stretched by at most 1 % so that it ends on t1, and t1 itself is returned):
+ * One-step methods with embedded error control integrating dx/dt = f(t, x)
+ * from t0 to t1: either EXACTLY to t1 (the last step is shortened or
+ * stretched by at most 1 % so that it ends on t1, and t1 itself is returned),
+ * or, for the Dormand-Prince methods with `overshoot`, past t1 with x(t1)
+ * from the dense output (see bg_ode below):
  *
  *   bg_ode_dopri5 : Dormand-Prince 5(4), explicit, FSAL (Hairer's DOPRI5
  *                   coefficients and error estimator).
+ *   bg_ode_dop853 : Dormand-Prince 8(5,3), explicit, order 8, FSAL (Hairer,
+ *                   Norsett & Wanner's DOP853 coefficients and its combined
+ *                   5th/3rd-order error estimate); for tight tolerances.
  *   bg_ode_rodas4 : RODAS4, a 6-stage L-stable stiffly accurate Rosenbrock
  *                   method of order 4(3) (Hairer & Wanner, Solving ODEs II,
  *                   sect. IV.7) using the analytic Jacobian df/dx and a
@@ -31,6 +36,7 @@
 
 #define BG_ODE_DOPRI5 0
 #define BG_ODE_RODAS4 1
+#define BG_ODE_DOP853 2
 
 /* Callbacks return 0 on success, BG_ODE_RHS_SOFT when the values are not
  * finite (the integrator rejects the step and retries with a smaller one;
@@ -55,7 +61,7 @@ typedef struct {
     /* diagnostics of the last failure */
     int model_status;    /* error code returned by f / jac                   */
     double t_fail;       /* time at which the failure happened               */
-    /* first-same-as-last carried over calls (Dormand-Prince only): when f0 is
+    /* first-same-as-last carried over calls (the Dormand-Prince methods): when f0 is
        not NULL, a successful call leaves f(t1, x(t1)) in f0 and sets
        f0_valid; a call that finds f0_valid set uses f0 as f(t0, x) instead of
        evaluating it (the caller clears f0_valid whenever t, x, the inputs or
@@ -65,11 +71,29 @@ typedef struct {
     /* workspace, owned by the caller */
     double *work;        /* bg_ode_work_doubles(n) doubles                   */
     int *iwork;          /* n ints                                           */
+    /* Stepping past t1 (the Dormand-Prince methods): with overshoot set, the
+       steps are not shortened to end on t1; x(t1) comes from the dense output
+       of the step that passes t1 (order 4 for DOPRI5, 7 for DOP853), and the
+       integrator's own point (t_a >= t1, kept in work) is the continuation:
+       a call with cont_valid set whose t0 lies on the last step
+       [t_prev, t_a] goes on from there (or only interpolates when t1 <= t_a),
+       ignoring x.  No step ends after max(t1, t_end) (HUGE_VAL: no bound).  The caller
+       clears cont_valid (and f0_valid) whenever t, x, the inputs, the
+       parameters or the tolerances changed in between.  Without overshoot
+       every call ends on t1 exactly (and leaves a continuation at t1). */
+    int overshoot;       /* in                                               */
+    double t_end;        /* in: no step beyond max(t1, t_end), see above     */
+    int cont_valid;      /* in/out                                           */
+    int dense_valid;     /* out: the dense output of the last step is kept   */
+    double t_a, t_prev, h_a;  /* out: the continuation's point, last step  */
 } bg_ode;
 
 size_t bg_ode_work_doubles(int n);
 
 int bg_ode_dopri5(bg_ode *s, bg_ode_rhs f, void *ctx,
+                  double t0, double t1, double *x);
+
+int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
                   double t0, double t1, double *x);
 
 int bg_ode_rodas4(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
