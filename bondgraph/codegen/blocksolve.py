@@ -109,7 +109,13 @@ def _instance_groups(mem: dict) -> dict:
 
 
 def _merge_groups(key: dict, deps: dict, seeds: set) -> dict:
-    """Merge groups holding no seed variable into the neighbour they share most edges with."""
+    """Merge groups holding no seed variable into the neighbour they share most edges with.
+
+    One merge at a time: the first unseeded group (in sorted order) with a seeded neighbour
+    goes into the seeded neighbour it shares most dependencies with (ties: the greatest
+    name).  The edge counts between the current groups are kept and summed on each merge,
+    and the unseeded groups with a seeded neighbour wait in a heap (a group, once such,
+    stays such until merged, since seeded groups are never merged away)."""
     parent: dict = {}
 
     def find(g):
@@ -117,33 +123,37 @@ def _merge_groups(key: dict, deps: dict, seeds: set) -> dict:
             g = parent[g]
         return g
 
-    def has_seed(g):
-        return g in seeded
-
     seeded = {key[v] for v in seeds}
-    changed = True
-    while changed:
-        changed = False
-        edges: dict = {}
-        for v, used in deps.items():
-            gv = find(key[v])
-            for a in used:
-                ga = find(key[a])
-                if ga != gv:
-                    edges.setdefault(gv, {}).setdefault(ga, 0)
-                    edges[gv][ga] += 1
-                    edges.setdefault(ga, {}).setdefault(gv, 0)
-                    edges[ga][gv] += 1
-        for g in sorted(edges):
-            if has_seed(g) or find(g) != g:
+    edges: dict = {}
+    for v, used in deps.items():
+        gv = key[v]
+        for a in used:
+            ga = key[a]
+            if ga != gv:
+                ev = edges.setdefault(gv, {})
+                ev[ga] = ev.get(ga, 0) + 1
+                ea = edges.setdefault(ga, {})
+                ea[gv] = ea.get(gv, 0) + 1
+    ready = [g for g, nb in edges.items() if g not in seeded and any(h in seeded for h in nb)]
+    heapq.heapify(ready)
+    queued = set(ready)
+    while ready:
+        g = heapq.heappop(ready)
+        nb = edges.pop(g)
+        _n, h = max((n, x) for x, n in nb.items() if x in seeded)
+        parent[g] = h
+        eh = edges[h]
+        del eh[g]
+        for x, n in nb.items():
+            if x == h:
                 continue
-            cands = [(n, h) for h, n in edges[g].items() if has_seed(find(h))]
-            if not cands:
-                continue
-            _n, h = max(cands, key=lambda c: (c[0], c[1]))
-            parent[g] = find(h)
-            changed = True
-            break
+            ex = edges[x]
+            del ex[g]
+            ex[h] = ex.get(h, 0) + n
+            eh[x] = eh.get(x, 0) + n
+            if x not in seeded and x not in queued:
+                queued.add(x)
+                heapq.heappush(ready, x)
     return {v: find(g) for v, g in key.items()}
 
 
@@ -482,14 +492,34 @@ def elimination(res_masks: list[int], group: list | None = None, least_fill: boo
         stages = [set() for _ in order]
         for k in range(n):
             stages[rank[group[k]]].add(k)
+    col_of = {row_of[k]: k for k in range(n)}
+
+    def markowitz(c):
+        return ((len(cols[c]) - 1) * (len(rows[row_of[c]]) - 1), c)
+
+    def fill_first(c):
+        return (_fill(c, row_of[c], rows, cols), (len(cols[c]) - 1) * (len(rows[row_of[c]]) - 1), c)
+
+    # each column's key is cached and recomputed only when the pivot touched its pattern (its
+    # rows, its pivot row, or a row of its column); the least key comes from a heap whose stale
+    # entries are skipped.  Keys end in the column index: the same choice as a min over the stage
     steps, flops = [], 0
     for stage in stages:
+        key_of = None
         while stage:
-            if least_fill and len(stage) <= MIN_FILL_STAGE:
-                k = min(stage, key=lambda c: (_fill(c, row_of[c], rows, cols),
-                                              (len(cols[c]) - 1) * (len(rows[row_of[c]]) - 1), c))
-            else:
-                k = min(stage, key=lambda c: ((len(cols[c]) - 1) * (len(rows[row_of[c]]) - 1), c))
+            want = fill_first if least_fill and len(stage) <= MIN_FILL_STAGE else markowitz
+            if want is not key_of:
+                key_of = want
+                current = {c: key_of(c) for c in stage}
+                heap = list(current.values())
+                heapq.heapify(heap)
+            while True:
+                top = heap[0]
+                k = top[-1]
+                if k in stage and current[k] == top:
+                    break
+                heapq.heappop(heap)
+            heapq.heappop(heap)
             stage.discard(k)
             p = row_of[k]
             below = sorted(cols[k] - {p})
@@ -508,6 +538,16 @@ def elimination(res_masks: list[int], group: list | None = None, least_fill: boo
             remaining.discard(k)
             steps.append((p, k, below, right))
             flops += len(below) * (2 * len(right) + 3) + 2 * len(right) + 1
+            touched = set(right)
+            for i in below:
+                touched.add(col_of[i])
+                touched.update(rows[i])
+            for c in touched:
+                if c in stage:
+                    new = key_of(c)
+                    if new != current[c]:
+                        current[c] = new
+                        heapq.heappush(heap, new)
     return steps, flops
 
 
