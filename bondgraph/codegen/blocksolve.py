@@ -450,7 +450,7 @@ def _fill(k: int, p: int, rows: dict, cols: dict) -> int:
     for i in cols[k]:
         if i != p:
             ri = rows[i]
-            n += sum(1 for j in right if j != k and j not in ri)
+            n += len(right - ri) - (k in right and k not in ri)
     return n
 
 
@@ -538,10 +538,13 @@ def elimination(res_masks: list[int], group: list | None = None, least_fill: boo
             remaining.discard(k)
             steps.append((p, k, below, right))
             flops += len(below) * (2 * len(right) + 3) + 2 * len(right) + 1
+            # Markowitz's count reads the column's size and its pivot row's; the fill also the
+            # rows of the column
             touched = set(right)
             for i in below:
                 touched.add(col_of[i])
-                touched.update(rows[i])
+                if key_of is fill_first:
+                    touched.update(rows[i])
             for c in touched:
                 if c in stage:
                     new = key_of(c)
