@@ -11,6 +11,8 @@ recomputed.  On random small inputs (hypothesis) the outputs must be identical
 """
 from __future__ import annotations
 
+import random
+
 import networkx as nx
 import pytest
 from hypothesis import HealthCheck, given, settings, strategies as st
@@ -199,3 +201,28 @@ def test_elimination_of_a_dense_matrix_matches_the_reference(least_fill):
     # every key ties on fill and Markowitz count: the order is decided by the column index alone
     masks = [(1 << 6) - 1] * 6
     assert blocksolve.elimination(masks, None, least_fill) == reference_elimination(masks, None, least_fill, 200)
+
+
+@pytest.mark.parametrize("least_fill", [True, False])
+def test_elimination_matches_the_reference_on_larger_random_patterns(least_fill):
+    # larger and denser than the hypothesis cases (there a stale key rarely changes the choice);
+    # a fixed seed, so that a failure is reproducible
+    rng = random.Random(20261215)
+    for _ in range(400):
+        n = rng.randint(2, 18)
+        masks = [(1 << i) * rng.randint(0, 1) | sum(1 << b for b in {rng.randrange(n) for _ in range(rng.randint(1, 6))})
+                 for i in range(n)]
+        group = None if rng.random() < 0.5 else [f"g{rng.randint(0, 3)}" for _ in range(n)]
+        got = blocksolve.elimination(list(masks), None if group is None else list(group), least_fill)
+        assert got == reference_elimination(masks, group, least_fill, blocksolve.MIN_FILL_STAGE), masks
+
+
+def test_merge_groups_matches_the_reference_on_larger_random_inputs():
+    rng = random.Random(20261216)
+    for _ in range(300):
+        nv, ng = rng.randint(2, 60), rng.randint(2, 20)
+        key = {f"v{i}": f"g{rng.randrange(ng)}" for i in range(nv)}
+        variables = list(key)
+        deps = {v: sorted({rng.choice(variables) for _ in range(rng.randint(0, 3))}) for v in variables}
+        seeds = {v for v in variables if rng.random() < 0.15}
+        assert blocksolve._merge_groups(dict(key), deps, set(seeds)) == reference_merge_groups(key, deps, seeds)
