@@ -470,16 +470,18 @@ def elimination(res_masks: list[int], group: list | None = None, least_fill: boo
     if all(i in rows[i] for i in range(n)):
         row_of = list(range(n))
     else:
+        # rows are nodes 0..n-1, columns n..2n-1: integer nodes, whose hashes (and so the order
+        # of networkx's sets, and the matching) do not change from one process to the next
         bg = nx.Graph()
-        left = [("r", i) for i in range(n)]
+        left = list(range(n))
         bg.add_nodes_from(left)
-        bg.add_nodes_from(("c", k) for k in range(n))
+        bg.add_nodes_from(range(n, 2 * n))
         for i, cs in rows.items():
-            bg.add_edges_from((("r", i), ("c", k)) for k in cs)
+            bg.add_edges_from((i, n + k) for k in cs)
         match = nx.bipartite.maximum_matching(bg, top_nodes=left)
-        if sum(1 for k in range(n) if ("c", k) in match) < n:
+        if sum(1 for k in range(n) if n + k in match) < n:
             return None
-        row_of = [match[("c", k)][1] for k in range(n)]
+        row_of = [match[n + k] for k in range(n)]
     cols: dict = {k: set() for k in range(n)}
     for i, cs in rows.items():
         for k in cs:
