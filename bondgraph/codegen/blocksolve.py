@@ -569,6 +569,68 @@ def _tangent_cost(b) -> int:
     return terms
 
 
+def know_parameters(system) -> None:
+    """Give every block of ``system`` a numeric evaluator of the values its partials depend on.
+
+    ``b._point(expr)`` is the value of an expression over values computed
+    before the block, at the initial state, default inputs and parameters and
+    t = 0 (``None`` where it cannot be evaluated): what :func:`_unsafe_pivots`
+    judges the static pivots at.  Values are computed on demand, each once.
+    """
+    from ..equations import Assign
+    from ..model import t as time_symbol
+
+    known: dict = {time_symbol: 0.0}
+    for _name, sym, value, _unit in system.parameters:
+        try:
+            known[sym] = float(value)
+        except (TypeError, ValueError):
+            continue
+    try:
+        x0 = system.initial_state(None)
+        for st, v in zip(system.states, x0):
+            known[st.symbol] = float(v)
+    except Exception:  # noqa: BLE001 (an initial state that cannot be computed: judge without states)
+        pass
+    for _name, sym, default, _unit in system.inputs:
+        try:
+            known[sym] = float(default)
+        except (TypeError, ValueError):
+            continue
+    exprs = {st.symbol: st.expr for st in system.program if isinstance(st, Assign)}
+    block_vars = set()
+    for b in system.blocks:
+        block_vars.update(b.tears)
+        block_vars.update(a.symbol for a in b.inner)
+
+    def value(sym):
+        if sym in known:
+            return known[sym]
+        known[sym] = None  # a cycle or an unknown stays unknown
+        e = exprs.get(sym)
+        if e is not None and sym not in block_vars:
+            known[sym] = point(e)
+        return known[sym]
+
+    def point(e):
+        if e.is_Number:
+            return float(e)
+        subs = {}
+        for s_ in e.free_symbols:
+            v = value(s_)
+            if v is None:
+                return None
+            subs[s_] = v
+        try:
+            v = complex(e.xreplace(subs))
+        except (TypeError, ValueError):
+            return None
+        return v.real if v.imag == 0 else None
+
+    for b in system.blocks:
+        b._point = point
+
+
 def plan_for(b) -> Plan | None:
     """The structured solve of the linear block ``b``, or None when the dense solve is kept (cached)."""
     if getattr(b, "_plan", False) is not False:
@@ -624,9 +686,86 @@ def _plan(b) -> Plan | None:
     cost = _tangent_cost(blk) + flops
     if MODE != "structured" and not cost < GAIN * dense:
         return None
+    blk._point = getattr(b, "_point", None)
+    if _unsafe_pivots(blk, steps):
+        return None
     plan = Plan(blk, steps, ngroups, cost, dense)
     plan.cluster = best[1]
     return plan
+
+
+#: a pivot whose value at the parameters' defaults is below this (relative to its row) is not trusted
+SAFE_PIVOT = 1e-6
+
+
+def _unsafe_pivots(blk, steps) -> list:
+    """The pivots of the static order that may vanish while the model runs.
+
+    The order is fixed by the structure alone, so a pivot that is an entry of
+    the Newton matrix not changed by earlier eliminations and that depends on
+    the state can vanish: an entry of a rotation, ``sin(alpha) sin(q)``, is
+    zero at rest, and a joint that stays there (the robot's eyes) would send
+    every evaluation to the dense fallback (56-DOF robot: 882 local tears,
+    12 ms per call instead of 0.17 ms for the dense solve over its 56 default
+    tears).  Every pivot not changed by earlier steps is evaluated at the
+    initial point (``blk._point``, see :func:`know_parameters`; without it only
+    numbers count); a plan with one that is unknown or below
+    :data:`SAFE_PIVOT` of its row there is refused (the block keeps the dense
+    solve).  Pivots changed by earlier steps (Schur complements: articulated
+    inertias on a tree) are not judged.  A state-dependent pivot can still
+    cross zero elsewhere: the run-time check then takes the exact dense
+    fallback for those evaluations.
+    """
+    point = getattr(blk, "_point", None)
+    index = {tv: k for k, tv in enumerate(blk.tears)}
+    cache: dict = {}
+
+    def const(d):
+        if d.is_Number:
+            return float(d)
+        if d not in cache:
+            cache[d] = point(d) if point is not None else None
+        return cache[d]
+
+    g: dict = {}  # inner symbol -> {tear: value or None}
+    for a, parts in zip(blk.inner, blk.partials):
+        tan: dict = {}
+        for x, d in parts:
+            j = index.get(x)
+            dv = const(d)
+            if j is not None:
+                contrib = {j: dv}
+            else:
+                contrib = {k: (None if dv is None or v is None else dv * v) for k, v in g.get(x, {}).items()}
+            for k, v in contrib.items():
+                if k in tan:
+                    tan[k] = None if tan[k] is None or v is None else tan[k] + v
+                else:
+                    tan[k] = v
+        g[a.symbol] = tan
+    rows = []
+    for parts in blk.res_partials:
+        row: dict = {}
+        for x, d in parts:
+            j = index.get(x)
+            dv = const(d)
+            contrib = {j: dv} if j is not None else \
+                {k: (None if dv is None or v is None else dv * v) for k, v in g.get(x, {}).items()}
+            for k, v in contrib.items():
+                row[k] = (None if row[k] is None or v is None else row[k] + v) if k in row else v
+        rows.append(row)
+    touched: set = set()
+    unsafe = []
+    for p, k, below, right in steps:
+        if (p, k) not in touched:
+            v = rows[p].get(k, 0.0)
+            scale = max((abs(w) for w in rows[p].values() if w is not None), default=0.0)
+            if v is None or abs(v) <= SAFE_PIVOT * max(scale, 1.0):
+                unsafe.append((p, k))
+        for i in below:
+            for j in right:
+                touched.add((i, j))
+    return unsafe
 
 
 # ------------------------------------------------------------------ emission

@@ -1014,6 +1014,7 @@ def generate_c(system: EquationSystem, *, model_id: str = "model", jacobian: boo
     str
         C99 source; include path must contain ``bondgraph/codegen``.
     """
+    blocksolve.know_parameters(system)
     layout = Layout.of(system)
     nx, nu, ny = len(layout.states), len(layout.inputs), len(layout.outputs)
     # V, the crossing locals of chunked functions, follows the block matrices

@@ -498,6 +498,7 @@ class PythonModel:
 
 def generate_python(system: EquationSystem) -> PythonModel:
     """Print the program as Python and ``exec`` it."""
+    blocksolve.know_parameters(system)
     layout = Layout.of(system)
     chunks = []
 
