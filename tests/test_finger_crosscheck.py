@@ -124,7 +124,10 @@ def test_flow_driven_joint_efforts_are_the_inverse_dynamics(ref):
     err, res = crosscheck.flow_driven(system, ref, names, stop=1.0)
     assert err < 1e-9, err
     for k in range(1, 5):  # the outputs tau1..tau4 are those efforts
-        assert np.array_equal(res[f"tau{k}"], res[f"act[{k}].e"])
+        # (to rounding: outputs and recorded variables are printed by different
+        # programs, whose sums may add the same terms in another order)
+        a, b = res[f"tau{k}"], res[f"act[{k}].e"]
+        assert np.max(np.abs(a - b)) <= 1e-13 * np.max(np.abs(b)), (k, np.max(np.abs(a - b)))
     # and the joints follow qd_d = [0.5, 0.4, 0.3, 0.2] t exactly
     for k, c in enumerate((0.25, 0.2, 0.15, 0.1), start=1):
         assert np.max(np.abs(res[f"q{k}"] - c * res.time ** 2)) < 1e-9
