@@ -68,20 +68,14 @@ def _groups(names: Sequence[str], units: dict) -> list[tuple[str | None, list[st
     return [(k[1] if k[0] == "unit" else (units.get(k[1]) if units else None), groups[k]) for k in order]
 
 
-#: above this many outputs the default plot keeps the model's own (top-level) outputs
-MAX_DEFAULT_SIGNALS = 12
-
-
 def _default_names(result) -> list[str]:
-    """The outputs, or the states when there are none; for a big model whose library
-    components declare outputs of their own (``mm.base.wr.omega``), only the model's
-    top-level outputs (names without a dot), when it declares any."""
+    """The model's own (top-level) outputs, names without a dot, when it declares
+    any; else every output (those of its library components, ``motor.i``); else
+    the states.  A component's outputs often repeat the model's own (the DC motor
+    drive's ``i`` is ``motor.i``), and a big model has hundreds of them."""
     outputs = list(result.output_names)
-    if len(outputs) > MAX_DEFAULT_SIGNALS:
-        top = [n for n in outputs if "." not in n]
-        if top:
-            return top
-    return outputs or list(result.state_names) or [n for n in result.names]
+    top = [n for n in outputs if "." not in n]
+    return top or outputs or list(result.state_names) or [n for n in result.names]
 
 
 def plot_result(result, names: Sequence[str] | None = None, path=None, title: str | None = None):
@@ -91,10 +85,9 @@ def plot_result(result, names: Sequence[str] | None = None, path=None, title: st
     ----------
     result : SimulationResult
     names : sequence of str, optional
-        Signals to plot; default: the outputs, or the states when the model
-        declares no outputs.  With more than :data:`MAX_DEFAULT_SIGNALS`
-        outputs, only the model's own top-level outputs (names without a dot)
-        are plotted by default, not those of its library components.
+        Signals to plot; default: the model's own top-level outputs (names
+        without a dot), or, when it declares none, the outputs of its library
+        components, or the states when there are no outputs at all.
     path : str or Path, optional
         Save the figure there; the suffix (``.png``, ``.svg``, ``.pdf``)
         picks the format.

@@ -241,11 +241,9 @@ def test_plot_unknown_signal():
 
 
 def test_plot_of_a_big_model_shows_its_own_outputs(tmp_path):
-    """More than MAX_DEFAULT_SIGNALS outputs: the default plot keeps the top-level
-    ones, not those of the library components (``cell[2].v``), with legends that
-    fit beside the axes."""
+    """The default plot keeps the top-level outputs, not those of the library
+    components (``cell[2].v``), with legends that fit beside the axes."""
     from bondgraph.lang import load_model
-    from bondgraph.plotting import MAX_DEFAULT_SIGNALS
     from bondgraph.simulate import simulate
 
     src = tmp_path / "cells.bg"
@@ -257,9 +255,30 @@ def test_plot_of_a_big_model_shows_its_own_outputs(tmp_path):
         '    output v_src = effort(s)\n    output v1 = cell[1].v\n}\n', encoding="utf-8")
     system = compile_model(load_model(src))
     result = simulate(system, 0.5, backend="numpy")
-    assert len(result.output_names) > MAX_DEFAULT_SIGNALS          # 16 nested + 2 own
+    assert len(result.output_names) == 18                           # 16 nested + 2 own
     fig = result.plot(path=tmp_path / "cells.png")
     plotted = [ln.get_label() for ax in fig.axes for ln in ax.get_lines()]
     assert sorted(plotted) == ["v1", "v_src"]
     every = result.plot(names=result.output_names)                  # all, when asked for
     assert len([ln for ax in every.axes for ln in ax.get_lines()]) == len(result.output_names)
+
+
+def test_default_plot_of_a_small_model_leaves_out_component_outputs_it_repeats(tmp_path):
+    """A model with a few outputs of its own and a component's: only its own are plotted by
+    default (the DC motor drive's ``i`` was drawn twice, as ``i`` and ``motor.i``); a model
+    with none of its own shows the component's."""
+    from bondgraph.lang import load_model
+    from bondgraph.simulate import simulate
+
+    cell = ('component Cell {\n    C c = 1\n    R r = 1\n    1 j\n    j -> c\n    j -> r\n'
+            '    port p : electrical = j\n    output v = effort(c)\n}\n')
+    own = tmp_path / "own.bg"
+    own.write_text(cell + 'model Own {\n    Se src = 1\n    Cell cell()\n    src -> cell.p\n'
+                   '    output v = cell.v\n}\n', encoding="utf-8")
+    none = tmp_path / "none.bg"
+    none.write_text(cell + 'model None_ {\n    Se src = 1\n    Cell cell()\n    src -> cell.p\n}\n',
+                    encoding="utf-8")
+    for path, want in ((own, ["v"]), (none, ["cell.v"])):
+        result = simulate(compile_model(load_model(path)), 0.2, backend="numpy")
+        fig = result.plot(path=tmp_path / (path.stem + ".png"))
+        assert sorted(ln.get_label() for ax in fig.axes for ln in ax.get_lines()) == want
