@@ -820,9 +820,14 @@ def mass_matrix(system: EquationSystem, x, u=None, t: float = 0.0, params=None, 
 
 
 def linearize(system: EquationSystem, x0=None, u0=None, t0: float = 0.0, params=None, backend: str = "numpy",
-              eps: float = 1e-6):
-    """A, B, C, D of ``dx = f(x,u)``, ``y = g(x,u)`` at an operating point (central differences)."""
-    model = compile_backend(system, backend)
+              eps: float = 1e-6, model=None):
+    """A, B, C, D of ``dx = f(x,u)``, ``y = g(x,u)`` at an operating point (central differences).
+
+    ``model``: an already compiled model of ``system`` (``derivatives`` and
+    ``outputs`` of ``(t, x, u, p)``) to evaluate instead of ``backend``'s.
+    """
+    if model is None:
+        model = compile_backend(system, backend)
     pv = system.parameter_values(params)
     p = np.array([pv[n] for n in system.parameter_names], dtype=float)
     x0 = system.initial_state(params) if x0 is None else np.asarray(x0, dtype=float)

@@ -36,6 +36,7 @@ from .description import (
     FmuSolverSettings,
     FmuState,
     _check_experiment,
+    model_identifier_from_name,
 )
 from .fmu import build_fmu
 
@@ -172,26 +173,32 @@ def _element_value(system: EquationSystem, st, values: Mapping[str, float]) -> f
     return abs(number) if math.isfinite(number) and number != 0.0 else None
 
 
-def _linear_response(system: EquationSystem, x0, values: Mapping[str, float]) -> list[float] | None:
+def _linear_response(system: EquationSystem, x0, values: Mapping[str, float],
+                     model=None) -> list[float] | None:
     """max |x(t)| of the model linearised at ``x0`` and driven by its default inputs
     (an input whose default is 0 by one unit), at times spread logarithmically
     from a tenth of its fastest time constant to ten of its slowest (but no
     longer than five e-foldings of an unstable mode); ``None`` when the model
-    cannot be evaluated there."""
+    cannot be evaluated there.  ``model`` evaluates the derivatives (an object
+    with ``derivatives(t, x, u, p)``, such as a :class:`~bondgraph.codegen.c.CModel`,
+    or a callable returning one, called only when there are states); default:
+    the NumPy backend."""
     import numpy as np
 
     nx = len(system.states)
     if nx == 0:
         return []
+    if callable(model) and not hasattr(model, "derivatives"):
+        model = model()
     with warnings.catch_warnings(), np.errstate(all="ignore"):
         warnings.simplefilter("ignore")
-        return _peak_response(system, x0, values, nx)
+        return _peak_response(system, x0, values, nx, model)
 
 
 RESPONSE_POINTS = 60  # times at which the linear response is evaluated
 
 
-def _peak_response(system: EquationSystem, x0, values: Mapping[str, float], nx: int):
+def _peak_response(system: EquationSystem, x0, values: Mapping[str, float], nx: int, model=None):
     import numpy as np
     from scipy.linalg import expm
 
@@ -200,8 +207,9 @@ def _peak_response(system: EquationSystem, x0, values: Mapping[str, float], nx: 
     try:
         u = np.array([float(d) if float(d) != 0.0 else 1.0 for _n, _s, d, _u in system.inputs])
         x = np.asarray(x0, dtype=float)
-        A = linearize(system, x0=x, u0=u, params=dict(values))[0]
-        model = compile_backend(system, "numpy")
+        if model is None:
+            model = compile_backend(system, "numpy")
+        A = linearize(system, x0=x, u0=u, params=dict(values), model=model)[0]
         p = np.array([values[n] for n in system.parameter_names], dtype=float)
         f0 = np.asarray(model.derivatives(0.0, x, u, p), dtype=float)
         if not (np.all(np.isfinite(A)) and np.all(np.isfinite(f0))):
@@ -231,8 +239,60 @@ def _peak_response(system: EquationSystem, x0, values: Mapping[str, float], nx: 
         return None
 
 
+def _fmu_c_model(system: EquationSystem, source: str, n_statements: int,
+                 say: Callable[[str], None] = lambda _msg: None, compiler: str = "gcc"):
+    """The model C of an FMU (``source``, as :func:`build_fmu` gets it) as a loaded
+    :class:`~bondgraph.codegen.c.CModel`, or ``None`` without a compiler.
+
+    Its units are compiled exactly as :func:`build_fmu` compiles them (same
+    files, headers and flags, through the object cache), so that the FMU
+    build that follows reuses the objects; they are linked into a shared
+    library of their own in a temporary folder.
+
+    Raises
+    ------
+    ExportError
+        The model C does not compile (the same error the FMU build would give).
+    """
+    import shutil
+    import tempfile
+
+    from ..codegen.c import CModel
+    from .fmu import (CODEGEN_HEADERS, RUNTIME_HEADERS, _compile, _model_flags, codegen_header,
+                      fmi_headers_dir, model_source_files, runtime_dir)
+    from .objcache import compile_objects
+
+    cc = shutil.which(compiler)
+    if cc is None:
+        return None
+    say("estimating state nominals: compiling the model C")
+    files = model_source_files(source)
+    flags = _model_flags(source, len(files), n_statements)
+    tmp = Path(tempfile.mkdtemp(prefix="bondgraph-nominals-"))
+    try:
+        src = tmp / "sources"
+        src.mkdir()
+        for name, text in files:
+            (src / name).write_text(text, encoding="utf-8")
+        for name in RUNTIME_HEADERS:  # the headers build_fmu's sources/ holds (the object keys)
+            shutil.copyfile(runtime_dir() / name, src / name)
+        for name in CODEGEN_HEADERS:
+            (src / name).write_text(codegen_header(name), encoding="utf-8")
+        objects = compile_objects(cc, ["-fPIC", "-Werror=implicit-function-declaration", "-I.", "-I",
+                                       str(fmi_headers_dir())],
+                                  src, [n for n, _ in files], tmp, say=say,
+                                  file_flags={n: flags for n, _ in files})
+        library = tmp / "bg_nominals.so"
+        _compile([cc, "-shared", *[str(o) for o in objects], "-o", str(library), "-lm"], tmp)
+        model = CModel(system, library, source)  # loaded: the folder may go
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    say("estimating state nominals: linearising")
+    return model
+
+
 def state_nominals(system: EquationSystem, x0, values: Mapping[str, float],
-                   nominals: Mapping[str, float] | None = None) -> list[float]:
+                   nominals: Mapping[str, float] | None = None, *, model=None) -> list[float]:
     """The nominal (typical magnitude) of every state, in system order.
 
     Importers scale their absolute tolerances with it (FMPy: ``atol = rtol *
@@ -250,6 +310,12 @@ def state_nominals(system: EquationSystem, x0, values: Mapping[str, float],
     larger ``|x0|`` always wins.  ``nominals`` (by state name, or by element
     name for an element with one state) replaces the estimate.
 
+    ``model`` evaluates the derivatives for the linearisation: a compiled
+    model with ``derivatives(t, x, u, p)`` (the C one of the FMU, see
+    :func:`export_fmu`), or a callable that returns one (or ``None``), called
+    once when the model has states.  Default: the NumPy backend, whose
+    generation costs seconds for big models (27 s CPU at 56 DOF).
+
     Raises
     ------
     ExportError
@@ -257,7 +323,7 @@ def state_nominals(system: EquationSystem, x0, values: Mapping[str, float],
         finite number > 0 (all problems at once).
     """
     out = []
-    response = _linear_response(system, x0, values)
+    response = _linear_response(system, x0, values, model)
     for k, st in enumerate(system.states):
         scale = _element_value(system, st, values)
         scale = 1.0 if scale is None else min(1.0, max(NOMINAL_FLOOR, scale))
@@ -353,7 +419,7 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
                     atol: float = 1e-9, max_step: float = 0.0,
                     nominals: Mapping[str, float] | None = None,
                     tolerance: float | None = DEFAULT_TOLERANCE, stop_time: float | None = None,
-                    step_size: float | None = None) -> FmuDescription:
+                    step_size: float | None = None, nominal_model=None) -> FmuDescription:
     """The :class:`FmuDescription` of ``system``.
 
     Parameters
@@ -374,6 +440,8 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
         estimates of :func:`state_nominals`.
     tolerance, stop_time, step_size
         The ``DefaultExperiment`` (see :func:`default_experiment`).
+    nominal_model : optional
+        The ``model`` of :func:`state_nominals` (default: the NumPy backend).
 
     Descriptions are the model's doc strings (parameters, inputs, outputs,
     the model; a state gets its element's doc string, or that of the
@@ -404,7 +472,7 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
         raise ExportError(f"non-finite initial states in model '{system.name}'", diagnostics=diags)
 
     der_deps, out_deps = structural_dependencies(system)
-    nominal = state_nominals(system, x0, values, nominals)
+    nominal = state_nominals(system, x0, values, nominals, model=nominal_model)
     m = system.model
     states = [FmuState(st.name, state_unit(system, k), float(x0[k]), _state_description(system, st),
                        nominal=nominal[k])
@@ -546,22 +614,38 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
     if out.exists() and not overwrite:  # fail before the slow steps
         raise ExportError(f"{out} already exists (pass overwrite=True to replace it)")
     system.require_known_inputs("an FMU", ExportError)  # no der(u) for derivative causality
+    generated: list[str] = []
+
+    def model_c() -> str:
+        if not generated:
+            say("generating the model C")
+            try:
+                # the symbolic Jacobian only for small models: above that it multiplies gcc's
+                # time by 6 to 10 (issue 9); bg_jacobian is then central differences
+                generated.append(generate_c(
+                    system, model_id=model_identifier_from_name(model_name or system.name),
+                    jacobian=len(system.states) <= FMU_SYMBOLIC_JACOBIAN_STATES
+                    and _want_symbolic_jacobian(system)))
+            except ExportError:
+                raise
+            except BondGraphError as exc:
+                raise ExportError(f"cannot generate C for model '{system.name}'",
+                                  diagnostics=exc.diagnostics) from None
+        return generated[0]
+
+    def nominal_model():
+        # the nominals linearise the FMU's own model C: its objects go to the object
+        # cache, so that build_fmu compiles only the runtime (issue 9)
+        return _fmu_c_model(system, model_c(), _count_statements(system), say)
+
     say("describing the FMU variables and dependencies")
     desc = fmu_description(system, params=params, model_name=model_name, solver=solver,
                            rtol=rtol, atol=atol, max_step=max_step, nominals=nominals,
-                           tolerance=tolerance, stop_time=stop_time, step_size=step_size)
-    say("generating the model C")
-    try:
-        # the symbolic Jacobian only for small models: above that it multiplies gcc's
-        # time by 6 to 10 (issue 9); bg_jacobian is then central differences
-        source = generate_c(system, model_id=desc.identifier,
-                            jacobian=len(system.states) <= FMU_SYMBOLIC_JACOBIAN_STATES
-                            and _want_symbolic_jacobian(system))
-    except ExportError:
-        raise
-    except BondGraphError as exc:
-        raise ExportError(f"cannot generate C for model '{system.name}'",
-                          diagnostics=exc.diagnostics) from None
+                           tolerance=tolerance, stop_time=stop_time, step_size=step_size,
+                           nominal_model=nominal_model)
+    if desc.identifier != model_identifier_from_name(model_name or system.name):
+        generated.clear()  # never with fmu_description's naming; the header comment names it
+    source = model_c()
     return build_fmu(source, desc, out, fmi_type=fmi_type, sources=sources,
                      overwrite=overwrite, progress=progress, n_statements=_count_statements(system))
 
