@@ -1,8 +1,9 @@
 """State nominals of an FMU estimated on the FMU's own model C (issue 9).
 
 The export used to linearise the model for its nominals with the NumPy
-backend, whose generation (sympy printing and Python ``compile``) cost 4 s
-CPU for ``robots/mobile_manipulator.bg`` and 17 s for ``robots/assistant.bg``.
+backend, whose generation (sympy printing and Python ``compile``) cost 2 s
+CPU for ``robots/mobile_manipulator.bg`` and 7.5 s for ``robots/assistant.bg``
+(docs/benchmarks.md, "FMU export: state nominals").
 :func:`export_fmu` now compiles the model C it ships, through the object
 cache, and linearises that library; the FMU build then reuses the objects.
 
@@ -10,9 +11,11 @@ cache, and linearises that library; the FMU build then reuses the objects.
   code path of before).  Both evaluate the same equations, so central
   differences of the two agree up to the rounding of the derivatives divided
   by the step (1e-6): every nominal must agree to 1e-9 relative on the DC
-  motor (seen: equal to the last bit) and on an RC stage driven by an input.
-  The nominals compared are not the cap of 1 (which would hide any
-  difference).
+  motor (seen: equal to the last bit) and on two RC stages driven by an
+  input, the first C nonlinear (``e = q/C1 + K3 q^3``: at q = 0 the central
+  difference of q^3 is h^2, so a different step, say 1e-3, changes its
+  nominal by 3 %; seen: equal to the last bit).  The nominals compared are
+  not the cap of 1 (which would hide any difference).
 * Without a compiler the C model is ``None`` and the NumPy backend is used.
 * An export says "estimating state nominals", writes the reference nominals
   into ``modelDescription.xml`` (to 1e-9) and compiles the model units once:
@@ -37,7 +40,8 @@ MOTOR = REPO / "robots" / "dc_motor.bg"
 AGREE = 1e-9  # relative, C versus NumPy central differences (see the module docstring)
 
 RC = """\
-model RcStages "two RC stages driven by a voltage input" {
+model RcStages "two RC stages driven by a voltage input, the first C nonlinear" {
+    param K3 = 1e7
     param R1 = 2
     param R2 = 5
     param C1 = 3e-3
@@ -48,7 +52,7 @@ model RcStages "two RC stages driven by a voltage input" {
     0 n1
     1 j2
     R r1 = R1
-    C c1 = C1
+    C c1 { e = q/C1 + K3*q^3 }
     R r2 = R2
     C c2 = C2
     src -> j1

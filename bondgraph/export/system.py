@@ -242,7 +242,8 @@ def _peak_response(system: EquationSystem, x0, values: Mapping[str, float], nx: 
 def _fmu_c_model(system: EquationSystem, source: str, n_statements: int,
                  say: Callable[[str], None] = lambda _msg: None, compiler: str = "gcc"):
     """The model C of an FMU (``source``, as :func:`build_fmu` gets it) as a loaded
-    :class:`~bondgraph.codegen.c.CModel`, or ``None`` without a compiler.
+    :class:`~bondgraph.codegen.c.CModel`, or ``None`` without a compiler or when
+    the library cannot be loaded (the caller falls back to the NumPy backend).
 
     Its units are compiled exactly as :func:`build_fmu` compiles them (same
     files, headers and flags, through the object cache), so that the FMU
@@ -257,7 +258,7 @@ def _fmu_c_model(system: EquationSystem, source: str, n_statements: int,
     import shutil
     import tempfile
 
-    from ..codegen.c import CModel
+    from ..codegen.c import CModel, _jobs
     from .fmu import (CODEGEN_HEADERS, RUNTIME_HEADERS, _compile, _model_flags, codegen_header,
                       fmi_headers_dir, model_source_files, runtime_dir)
     from .objcache import compile_objects
@@ -268,7 +269,10 @@ def _fmu_c_model(system: EquationSystem, source: str, n_statements: int,
     say("estimating state nominals: compiling the model C")
     files = model_source_files(source)
     flags = _model_flags(source, len(files), n_statements)
-    tmp = Path(tempfile.mkdtemp(prefix="bondgraph-nominals-"))
+    try:
+        tmp = Path(tempfile.mkdtemp(prefix="bondgraph-nominals-"))
+    except OSError:
+        return None
     try:
         src = tmp / "sources"
         src.mkdir()
@@ -280,11 +284,13 @@ def _fmu_c_model(system: EquationSystem, source: str, n_statements: int,
             (src / name).write_text(codegen_header(name), encoding="utf-8")
         objects = compile_objects(cc, ["-fPIC", "-Werror=implicit-function-declaration", "-I.", "-I",
                                        str(fmi_headers_dir())],
-                                  src, [n for n, _ in files], tmp, say=say,
+                                  src, [n for n, _ in files], tmp, jobs=_jobs(), say=say,
                                   file_flags={n: flags for n, _ in files})
         library = tmp / "bg_nominals.so"
         _compile([cc, "-shared", *[str(o) for o in objects], "-o", str(library), "-lm"], tmp)
         model = CModel(system, library, source)  # loaded: the folder may go
+    except OSError:  # a full or read-only temporary folder, a library that does not load
+        return None
     finally:
         shutil.rmtree(tmp, ignore_errors=True)
     say("estimating state nominals: linearising")
@@ -314,7 +320,7 @@ def state_nominals(system: EquationSystem, x0, values: Mapping[str, float],
     model with ``derivatives(t, x, u, p)`` (the C one of the FMU, see
     :func:`export_fmu`), or a callable that returns one (or ``None``), called
     once when the model has states.  Default: the NumPy backend, whose
-    generation costs seconds for big models (27 s CPU at 56 DOF).
+    generation costs seconds for big models (7.5 s CPU at 56 DOF).
 
     Raises
     ------
@@ -643,8 +649,6 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
                            rtol=rtol, atol=atol, max_step=max_step, nominals=nominals,
                            tolerance=tolerance, stop_time=stop_time, step_size=step_size,
                            nominal_model=nominal_model)
-    if desc.identifier != model_identifier_from_name(model_name or system.name):
-        generated.clear()  # never with fmu_description's naming; the header comment names it
     source = model_c()
     return build_fmu(source, desc, out, fmi_type=fmi_type, sources=sources,
                      overwrite=overwrite, progress=progress, n_statements=_count_statements(system))
