@@ -454,7 +454,8 @@ def _fill(k: int, p: int, rows: dict, cols: dict) -> int:
     return n
 
 
-def elimination(res_masks: list[int], group: list | None = None, least_fill: bool = True) -> tuple[list, int] | None:
+def elimination(res_masks: list[int], group: list | None = None, least_fill: bool = True,
+                forbidden: frozenset | set = frozenset()) -> tuple[list, int] | None:
     """Static sparse LU of a matrix with row patterns ``res_masks``: (steps, flops), or None.
 
     Pivots are the entries of a perfect matching of rows to columns (the
@@ -463,6 +464,13 @@ def elimination(res_masks: list[int], group: list | None = None, least_fill: boo
     Markowitz alone in stages above :data:`MIN_FILL_STAGE` columns), group by group
     when ``group`` (the group of each column) is given and the groups form a
     forest: leaves to root, so that the fill stays inside each parent.
+
+    ``forbidden`` (row, column) positions are not taken as pivots while they
+    hold their original entry: the matching is repaired around them (each
+    column that loses its row takes another by an augmenting path, the rest of
+    the matching kept), and a column still matched on one waits until an
+    earlier step has modified that entry; None if the order cannot then be
+    completed.  With nothing forbidden the result is the order above.
     """
     n = len(res_masks)
     order = group_order(res_masks, group) if group is not None else None
@@ -482,6 +490,11 @@ def elimination(res_masks: list[int], group: list | None = None, least_fill: boo
         if sum(1 for k in range(n) if n + k in match) < n:
             return None
         row_of = [match[n + k] for k in range(n)]
+    if forbidden:
+        row_of = _repair_matching(rows, row_of, forbidden)
+    # columns whose pivot is a forbidden entry not yet modified: they wait until it is
+    pending = {k for k in range(n) if (row_of[k], k) in forbidden}
+    waiting: set = set()
     cols: dict = {k: set() for k in range(n)}
     for i, cs in rows.items():
         for k in cs:
@@ -513,13 +526,17 @@ def elimination(res_masks: list[int], group: list | None = None, least_fill: boo
             if want is not key_of:
                 key_of = want
                 current = {c: key_of(c) for c in stage}
-                heap = list(current.values())
+                heap = [v for c, v in current.items() if c not in waiting]
                 heapq.heapify(heap)
             while True:
+                if not heap:
+                    return None  # only columns waiting on a forbidden pivot are left
                 top = heap[0]
                 k = top[-1]
-                if k in stage and current[k] == top:
-                    break
+                if k in stage and current[k] == top and k not in waiting:
+                    if k not in pending:
+                        break
+                    waiting.add(k)
                 heapq.heappop(heap)
             heapq.heappop(heap)
             stage.discard(k)
@@ -547,13 +564,77 @@ def elimination(res_masks: list[int], group: list | None = None, least_fill: boo
                 touched.add(col_of[i])
                 if key_of is fill_first:
                     touched.update(rows[i])
+            if pending:
+                rset = set(right)
+                for i in below:
+                    c = col_of[i]
+                    if c in pending and c in rset:  # its forbidden pivot entry is modified now
+                        pending.discard(c)
+                        if c in waiting:
+                            waiting.discard(c)
+                            touched.add(c)
+                            current[c] = None
             for c in touched:
-                if c in stage:
+                if c in stage and c not in waiting:
                     new = key_of(c)
                     if new != current[c]:
                         current[c] = new
                         heapq.heappush(heap, new)
     return steps, flops
+
+
+def _repair_matching(rows: dict, row_of: list, forbidden) -> list:
+    """``row_of`` with its forbidden (row, column) pairs replaced where an augmenting path allows.
+
+    Each column matched on a forbidden entry is unmatched in turn and takes a
+    row by the shortest alternating path over allowed entries (breadth first,
+    rows by index); the other pairs stay unless the path moves them.  A column
+    without such a path keeps its pair (it then waits, see :func:`elimination`).
+    """
+    row_of = list(row_of)
+    cols_of_row = rows  # row -> its columns
+    rows_of_col: dict = {}
+    for i, cs in cols_of_row.items():
+        for k in cs:
+            rows_of_col.setdefault(k, []).append(i)
+    for k in rows_of_col:
+        rows_of_col[k].sort()
+    for k0 in sorted(k for k in range(len(row_of)) if (row_of[k], k) in forbidden):
+        p0 = row_of[k0]
+        col_of = {r: c for c, r in enumerate(row_of)}
+        del col_of[p0]  # row p0 is free: the path may end there, but not on (p0, k0)
+        prev: dict = {}  # row -> the column that reached it
+        seen_cols = {k0}
+        frontier = [k0]
+        end = None
+        while frontier and end is None:
+            nxt = []
+            for c in frontier:
+                for i in rows_of_col.get(c, ()):
+                    if i in prev or (i, c) in forbidden:
+                        continue
+                    prev[i] = c
+                    if i not in col_of:
+                        end = i
+                        break
+                    c2 = col_of[i]
+                    if c2 not in seen_cols:
+                        seen_cols.add(c2)
+                        nxt.append(c2)
+                if end is not None:
+                    break
+            frontier = nxt
+        if end is None:
+            continue
+        i = end
+        while True:  # flip the path: each column on it takes the row that it reached
+            c = prev[i]
+            old = row_of[c]
+            row_of[c] = i
+            if c == k0:
+                break
+            i = old
+    return row_of
 
 
 def _tangent_cost(b) -> int:
@@ -687,8 +768,26 @@ def _plan(b) -> Plan | None:
     if MODE != "structured" and not cost < GAIN * dense:
         return None
     blk._point = getattr(b, "_point", None)
-    if _unsafe_pivots(blk, steps):
-        return None
+    forbidden: set = set()
+    rows = _point_rows(blk)
+    for _round in range(PIVOT_ROUNDS + 1):
+        unsafe = _unsafe_pivots(blk, steps, rows)
+        if not unsafe:
+            break
+        if _round == PIVOT_ROUNDS or forbidden.intersection(unsafe):
+            return None  # (a forbidden entry that waited until modified is still unsafe)
+        # order again with those pivots and every entry that vanishes at the initial point
+        # forbidden (only when there is an unsafe pivot: other orders stay as they are)
+        if not forbidden:
+            forbidden = _vanishing_entries(rows)
+        forbidden.update(unsafe)
+        el = elimination(blk.res_masks, blk.groups, forbidden=forbidden)
+        if el is None:
+            return None
+        steps, flops = el
+        cost = _tangent_cost(blk) + flops
+        if MODE != "structured" and not cost < GAIN * dense:
+            return None
     plan = Plan(blk, steps, ngroups, cost, dense)
     plan.cluster = best[1]
     return plan
@@ -696,26 +795,15 @@ def _plan(b) -> Plan | None:
 
 #: a pivot whose value at the parameters' defaults is below this (relative to its row) is not trusted
 SAFE_PIVOT = 1e-6
+#: a pivot changed by earlier steps is unsafe below this of its row (no absolute floor: an
+#: articulated inertia of a finger link is 1e-6 of the unit): an exact cancellation
+CANCELLED = 1e-10
+#: orders tried again with the unsafe pivots found so far forbidden (see :func:`elimination`)
+PIVOT_ROUNDS = 6
 
 
-def _unsafe_pivots(blk, steps) -> list:
-    """The pivots of the static order that may vanish while the model runs.
-
-    The order is fixed by the structure alone, so a pivot that is an entry of
-    the Newton matrix not changed by earlier eliminations and that depends on
-    the state can vanish: an entry of a rotation, ``sin(alpha) sin(q)``, is
-    zero at rest, and a joint that stays there (the robot's eyes) would send
-    every evaluation to the dense fallback (56-DOF robot: 882 local tears,
-    12 ms per call instead of 0.17 ms for the dense solve over its 56 default
-    tears).  Every pivot not changed by earlier steps is evaluated at the
-    initial point (``blk._point``, see :func:`know_parameters`; without it only
-    numbers count); a plan with one that is unknown or below
-    :data:`SAFE_PIVOT` of its row there is refused (the block keeps the dense
-    solve).  Pivots changed by earlier steps (Schur complements: articulated
-    inertias on a tree) are not judged.  A state-dependent pivot can still
-    cross zero elsewhere: the run-time check then takes the exact dense
-    fallback for those evaluations.
-    """
+def _point_rows(blk) -> list:
+    """The Newton matrix at the initial point: per residual {column: value, or None if unknown}."""
     point = getattr(blk, "_point", None)
     index = {tv: k for k, tv in enumerate(blk.tears)}
     cache: dict = {}
@@ -754,17 +842,64 @@ def _unsafe_pivots(blk, steps) -> list:
             for k, v in contrib.items():
                 row[k] = (None if row[k] is None or v is None else row[k] + v) if k in row else v
         rows.append(row)
+    return rows
+
+
+def _vanishing_entries(rows: list) -> set:
+    """(row, column) of the entries of :func:`_point_rows` that are (near) zero there."""
+    out = set()
+    for i, row in enumerate(rows):
+        scale = max((abs(w) for w in row.values() if w is not None), default=0.0)
+        out.update((i, k) for k, w in row.items() if w is not None and abs(w) <= SAFE_PIVOT * max(scale, 1.0))
+    return out
+
+
+def _unsafe_pivots(blk, steps, rows: list | None = None) -> list:
+    """The pivots of the static order that may vanish while the model runs.
+
+    The order is fixed by the structure alone, so a pivot that is an entry of
+    the Newton matrix not changed by earlier eliminations and that depends on
+    the state can vanish: an entry of a rotation, ``sin(alpha) sin(q)``, is
+    zero at rest, and a joint that stays there (the robot's eyes) would send
+    every evaluation to the dense fallback (56-DOF robot: 882 local tears,
+    12 ms per call instead of 0.17 ms for the dense solve over its 56 default
+    tears).  The matrix is evaluated at the initial point (``blk._point``, see
+    :func:`know_parameters`; without it only numbers count; ``rows``: from
+    :func:`_point_rows`) and the elimination replayed on it: a pivot not
+    changed by earlier steps is unsafe there when unknown or below
+    :data:`SAFE_PIVOT` of its row (at least 1); a changed one (a Schur
+    complement: an articulated inertia on a tree) when below
+    :data:`CANCELLED` of its row, an exact cancellation (56-DOF robot: an
+    entry that is 0 at every state), and not judged when unknown.
+    :func:`_plan` then orders again with such positions forbidden as pivots
+    (:func:`elimination`), and refuses the plan (the block keeps the dense
+    solve) when no order avoids them.  A state-dependent pivot can still
+    cross zero elsewhere: the run-time check then takes the exact dense
+    fallback for those evaluations.
+    """
+    rows = [dict(r) for r in (rows if rows is not None else _point_rows(blk))]
+    # the elimination replayed on those values: a modified pivot is judged where it is known
     touched: set = set()
     unsafe = []
     for p, k, below, right in steps:
-        if (p, k) not in touched:
-            v = rows[p].get(k, 0.0)
-            scale = max((abs(w) for w in rows[p].values() if w is not None), default=0.0)
-            if v is None or abs(v) <= SAFE_PIVOT * max(scale, 1.0):
+        rp = rows[p]
+        v = rp.get(k, 0.0)
+        scale = max((abs(w) for w in rp.values() if w is not None), default=0.0)
+        modified = (p, k) in touched
+        if v is None:
+            if not modified:
                 unsafe.append((p, k))
+        elif abs(v) <= (CANCELLED * scale if modified else SAFE_PIVOT * max(scale, 1.0)):
+            unsafe.append((p, k))
+            v = None
         for i in below:
+            ri = rows[i]
+            a = ri.pop(k, 0.0)
+            m = None if a is None or v is None else a / v
             for j in right:
                 touched.add((i, j))
+                w, u = ri.get(j, 0.0), rp.get(j, 0.0)
+                ri[j] = None if m is None or w is None or u is None else w - m * u
     return unsafe
 
 
