@@ -768,22 +768,10 @@ def _plan(b) -> Plan | None:
     if MODE != "structured" and not cost < GAIN * dense:
         return None
     blk._point = getattr(b, "_point", None)
-    forbidden: set = set()
-    rows = _point_rows(blk)
-    for _round in range(PIVOT_ROUNDS + 1):
-        unsafe = _unsafe_pivots(blk, steps, rows)
-        if not unsafe:
-            break
-        if _round == PIVOT_ROUNDS or forbidden.intersection(unsafe):
-            return None  # (a forbidden entry that waited until modified is still unsafe)
-        # order again with those pivots and every entry that vanishes at the initial point
-        # forbidden (only when there is an unsafe pivot: other orders stay as they are)
-        if not forbidden:
-            forbidden = _vanishing_entries(rows)
-        forbidden.update(unsafe)
-        el = elimination(blk.res_masks, blk.groups, forbidden=forbidden)
-        if el is None:
-            return None
+    el = _safe_order(blk, steps, flops)
+    if el is None:
+        return None
+    if el[0] is not steps:
         steps, flops = el
         cost = _tangent_cost(blk) + flops
         if MODE != "structured" and not cost < GAIN * dense:
@@ -800,6 +788,32 @@ SAFE_PIVOT = 1e-6
 CANCELLED = 1e-10
 #: orders tried again with the unsafe pivots found so far forbidden (see :func:`elimination`)
 PIVOT_ROUNDS = 6
+
+
+def _safe_order(blk, steps: list, flops: int) -> tuple[list, int] | None:
+    """``(steps, flops)`` of a static order of ``blk`` without unsafe pivots, or None.
+
+    ``steps`` itself when it has none (see :func:`_unsafe_pivots`); else the
+    elimination again with the unsafe positions and every entry vanishing at
+    the initial point forbidden as pivots, the forbidden set growing with the
+    unsafe pivots of each new order, up to :data:`PIVOT_ROUNDS` times.
+    """
+    forbidden: set = set()
+    rows = _point_rows(blk)
+    for round_ in range(PIVOT_ROUNDS + 1):
+        unsafe = _unsafe_pivots(blk, steps, rows)
+        if not unsafe:
+            return steps, flops
+        if round_ == PIVOT_ROUNDS or forbidden.intersection(unsafe):
+            return None  # (a forbidden entry that waited until modified is still unsafe)
+        if not forbidden:
+            forbidden = _vanishing_entries(rows)
+        forbidden.update(unsafe)
+        el = elimination(blk.res_masks, blk.groups, forbidden=forbidden)
+        if el is None:
+            return None
+        steps, flops = el
+    return None
 
 
 def _point_rows(blk) -> list:
