@@ -13,11 +13,13 @@ forbidden as pivots (``elimination(forbidden=...)``, ``_safe_order``).
 from __future__ import annotations
 
 import sys
+import types
 from pathlib import Path
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings, strategies as st
+import pytest
 import sympy as sp
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 from bondgraph import assign_causality, derive_equations, load_model
 from bondgraph.codegen import blocksolve
@@ -243,3 +245,51 @@ def test_forbidden_positions_are_never_unmodified_pivots(data):
         assert masks[p] >> k & 1  # an entry of the pattern
         assert (p, k) not in forbidden or (p, k) in modified
         modified.update((i, j) for i in below for j in right)
+
+
+@pytest.mark.slow
+def test_the_robot_generated_code_agrees_with_the_dense_solve_without_falling_back():
+    """NumPy backend of the 56-DOF robot (about 25 s CPU): the structured solve vs the dense one.
+
+    At the initial state and at random states (tolerance 1e-12 relative to the
+    largest derivative); the dense fallback over the 882 local tears (an
+    ``np.linalg.solve`` of that size) is never taken.  On the original code
+    there was no structured solve for this block at all (and with the first
+    order every call fell back).
+    """
+    system = derive_equations(assign_causality(load_model(robots_dir() / "assistant.bg")))
+    b = _big_block(system)
+    plan = blocksolve.plan_for(b)
+    assert plan is not None
+    structured = generate_python(system)
+    old = blocksolve.MODE
+    try:
+        blocksolve.MODE = "dense"
+        b._plan = False
+        dense = generate_python(system)
+    finally:
+        blocksolve.MODE = old
+        b._plan = plan
+    assert "static order" in structured.source and "static order" not in dense.source
+    big = plan.block.size
+    calls = []
+    real = np.linalg.solve
+
+    def counting(a, y):
+        if a.shape[0] == big:
+            calls.append(a.shape)
+        return real(a, y)
+
+    fake = types.SimpleNamespace(**{k: getattr(np, k) for k in dir(np) if not k.startswith("__")})
+    fake.linalg = types.SimpleNamespace(solve=counting, LinAlgError=np.linalg.LinAlgError)
+    structured._der.__globals__["np"] = fake
+    pv = system.parameter_values(None)
+    p = np.array([pv[n] for n in system.parameter_names])
+    u = np.zeros(len(system.inputs))
+    x0 = system.initial_state()
+    rng = np.random.default_rng(1)
+    for k in range(6):
+        x = x0 if k == 0 else x0 + rng.normal(size=len(x0)) * (0.3 if k < 3 else 1.0)
+        f1, f2 = structured.derivatives(0.0, x, u, p), dense.derivatives(0.0, x, u, p)
+        assert np.max(np.abs(f1 - f2)) <= 1e-12 * max(1.0, np.max(np.abs(f2)))
+    assert calls == []
