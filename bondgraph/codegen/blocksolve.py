@@ -592,9 +592,8 @@ def _repair_matching(rows: dict, row_of: list, forbidden) -> list:
     without such a path keeps its pair (it then waits, see :func:`elimination`).
     """
     row_of = list(row_of)
-    cols_of_row = rows  # row -> its columns
     rows_of_col: dict = {}
-    for i, cs in cols_of_row.items():
+    for i, cs in rows.items():
         for k in cs:
             rows_of_col.setdefault(k, []).append(i)
     for k in rows_of_col:
