@@ -882,8 +882,8 @@ def _unsafe_pivots(blk, steps, rows: list | None = None) -> list:
     changed by earlier steps is unsafe there when unknown or below
     :data:`SAFE_PIVOT` of its row (at least 1); a changed one (a Schur
     complement: an articulated inertia on a tree) when below
-    :data:`CANCELLED` of its row, an exact cancellation (56-DOF robot: an
-    entry that is 0 at every state), and not judged when unknown.
+    :data:`CANCELLED` of its row, a cancellation (56-DOF robot: one that is 0
+    at rest and at random states), and not judged when unknown.
     :func:`_plan` then orders again with such positions forbidden as pivots
     (:func:`elimination`), and refuses the plan (the block keeps the dense
     solve) when no order avoids them.  A state-dependent pivot can still
