@@ -235,24 +235,38 @@ def child(which: str, batch: int, build: bool = True) -> None:
     cases = {"one": (cm.derivatives, (0.0, x, u, p), 1),
              "bare": (cm._der_fn, (0.0, cm._xp, cm._up, cm._pp, cm._dp, cm._wp), 1),
              "batch": (cm.derivatives_batch, (0.0, X, u, p), batch)}
-    pin = None
-    if n is not None:
-        try:
-            import pinocchio as pin
-        except ImportError:
-            pin = None
-    if pin is not None:
+    try:
+        import pinocchio as pin
+    except ImportError:
+        pin = None
+    err = note = None
+    if pin is not None and n is not None:
         data = link_chain(n)
         pm = pin_model(data)
         err = pin_check(data, pm)
         q, v, tau = (rng.uniform(-1, 1, n) for _ in range(3))
         cases["aba"] = (pin.aba, (pm, pm.createData(), q, v, tau), 1)
+    elif pin is not None and which.endswith(".bg"):
+        # the same tree through `bondgraph export-urdf` (a planar root and free wheels for the
+        # mobile robots: the no-slip constraint is not in a URDF, so pinocchio's system has
+        # two more velocities; the cost of its ABA is what compares)
+        try:
+            from bondgraph.export.urdf import render_urdf, urdf_tree
+
+            pm = pin.buildModelFromXML(render_urdf(urdf_tree(build_file(which))))  # a fresh model
+            q = pin.integrate(pm, pin.neutral(pm), rng.uniform(-1, 1, pm.nv))
+            v, tau = (rng.uniform(-1, 1, pm.nv) for _ in range(2))
+            cases["aba"] = (pin.aba, (pm, pm.createData(), q, v, tau), 1)
+            note = f"pinocchio model from export-urdf: nq = {pm.nq}, nv = {pm.nv}"
+        except Exception as exc:  # noqa: BLE001 (no pinocchio figure for this model, say why)
+            note = f"no pinocchio model from its URDF: {type(exc).__name__}: {exc}"
+            pin = None
     best = interleaved(cases)
     emit(stage="rhs", one=best["one"], bare=best["bare"], batch=best["batch"], batch_states=batch)
-    if pin is not None:
-        emit(stage="pin", available=True, version=pin.__version__, aba=best["aba"], check=err)
-    elif n is not None:
-        emit(stage="pin", available=False)
+    if pin is not None and "aba" in best:
+        emit(stage="pin", available=True, version=pin.__version__, aba=best["aba"], check=err, note=note)
+    else:
+        emit(stage="pin", available=False, note=note)
 
 
 # ---------------------------------------------------------------- parent
@@ -346,9 +360,11 @@ def main() -> None:
               f"{min(floors):.0f}-{max(floors):.0f} MB")
     for which in models:
         pin = res[which].get("pin")
-        if pin and pin.get("available"):
+        if pin and pin.get("available") and pin.get("check") is not None:
             print(f"pinocchio {pin['version']} model of chain N = {which} vs the Lagrange reference: "
                   f"max relative difference {pin['check']:.1e}")
+        if pin and pin.get("note"):
+            print(f"{which}: {pin['note']}")
     def col(ns, stage, key):
         return [res[str(n)][stage][key] for n in ns]
 
