@@ -148,7 +148,8 @@ def test_objects_are_cached_and_damaged_entries_rebuilt(tmp_path, monkeypatch):
     system = compile_model(load_model(MOTOR))
     said: list[str] = []
     export_fmu(system, tmp_path / "a.fmu", progress=said.append)
-    assert "compiling model.c, bg_fmu.c, bg_solvers.c" in said
+    # the model C is compiled first, for the state nominals; the FMU build reuses its object
+    assert "compiling model.c" in said and "compiling bg_fmu.c, bg_solvers.c" in said
     entries = sorted(folder.glob("fmu_*.o"))
     assert len(entries) == 3 and all(cache.verify_file(e) for e in entries)
 
@@ -161,7 +162,7 @@ def test_objects_are_cached_and_damaged_entries_rebuilt(tmp_path, monkeypatch):
         e.write_bytes(b"\x7fELF garbage")
     said.clear()
     out = export_fmu(system, tmp_path / "c.fmu", progress=said.append)
-    assert "compiling model.c, bg_fmu.c, bg_solvers.c" in said
+    assert "compiling model.c" in said and "compiling bg_fmu.c, bg_solvers.c" in said
     assert all(cache.verify_file(e) for e in entries)
     from fmpy.validation import validate_fmu
 
