@@ -7,8 +7,11 @@ to the dense fallback over 882 local tears: 12 ms per right-hand side instead
 of 0.17 ms for the dense solve over the 56 default tears.  ``plan_for`` finds
 such pivots (``blocksolve._unsafe_pivots``: unmodified ones that vanish or are
 unknown at the initial point, modified ones that cancel exactly there) and
-orders again with them, and every entry vanishing at the initial point,
-forbidden as pivots (``elimination(forbidden=...)``, ``_safe_order``).
+refuses the order.  With ``PIVOT_ROUNDS`` > 0 it orders again with them, and
+every entry vanishing at the initial point, forbidden as pivots
+(``elimination(forbidden=...)``, ``_safe_order``); that is off by default
+(the 56-DOF robot's retried order was not accurate enough, see
+``blocksolve.PIVOT_ROUNDS``), and tested here with it on.
 """
 from __future__ import annotations
 
@@ -50,10 +53,25 @@ def _replay(a: np.ndarray, r: np.ndarray, steps: list) -> tuple[np.ndarray, np.n
     return x, np.array(pivots)
 
 
-def test_a_pivot_that_is_zero_at_rest_is_avoided_by_ordering_again():
-    """The 56-DOF robot: the first order has unsafe pivots; the plan found instead has none.
+@pytest.fixture
+def retry(monkeypatch):
+    """Ordering again on (the default refuses the first order with an unsafe pivot)."""
+    monkeypatch.setattr(blocksolve, "PIVOT_ROUNDS", 6)
 
-    On the original code ``plan_for`` returned None here (the dense solve kept).
+
+def test_a_pivot_that_is_zero_at_rest_refuses_the_plan_by_default():
+    """The 56-DOF robot keeps the dense solve; fails on the code of 2be8ab9^ (a plan with a
+    pivot sin(alpha) sin(q) = 0 at rest, every call in the 882-tear fallback)."""
+    system = derive_equations(assign_causality(load_model(robots_dir() / "assistant.bg")))
+    b = _big_block(system)
+    assert b.size == 56
+    b._plan = False
+    assert blocksolve.plan_for(b) is None
+
+
+def test_a_pivot_that_is_zero_at_rest_is_avoided_by_ordering_again(retry):
+    """The 56-DOF robot with ordering again on: the first order has unsafe pivots; the plan found has none.
+
     The order is replayed on the Newton matrix at the initial point (dense
     NumPy): no pivot is near 0 there, so the run-time
     check does not fall back at rest (the slow test below checks it on the
@@ -170,7 +188,7 @@ def _hand_block(entries: dict, values: dict):
     return blk
 
 
-def test_the_order_again_avoids_a_pivot_zero_at_rest_and_solves_as_the_dense_solve():
+def test_the_order_again_avoids_a_pivot_zero_at_rest_and_solves_as_the_dense_solve(retry):
     """3x3: the first order pivots on sin(q) (zero at q = 0); the new one does not, and solves exactly.
 
     Fails on the original code (no ``_safe_order``: the plan was refused).  The
@@ -197,7 +215,7 @@ def test_the_order_again_avoids_a_pivot_zero_at_rest_and_solves_as_the_dense_sol
     assert blocksolve._safe_order(safe, steps, flops)[0] is steps
 
 
-def test_no_order_avoids_a_pivot_that_is_the_only_entry_of_its_column():
+def test_no_order_avoids_a_pivot_that_is_the_only_entry_of_its_column(retry):
     """Column 0 holds only sin(q): the matrix is singular at q = 0, so no safe order exists (None)."""
     q = sp.Symbol("q")
     entries = {0: {0: sp.sin(q), 1: 1}, 1: {1: 2, 2: 1}, 2: {1: 1, 2: 3}}
@@ -248,7 +266,7 @@ def test_forbidden_positions_are_never_unmodified_pivots(data):
 
 
 @pytest.mark.slow
-def test_the_robot_generated_code_agrees_with_the_dense_solve_without_falling_back():
+def test_the_robot_generated_code_agrees_with_the_dense_solve_without_falling_back(retry):
     """NumPy backend of the 56-DOF robot (about 25 s CPU): the structured solve vs the dense one.
 
     At the initial state and at random states (tolerance 1e-12 relative to the

@@ -785,8 +785,14 @@ SAFE_PIVOT = 1e-6
 #: a pivot changed by earlier steps is unsafe below this of its row (no absolute floor: an
 #: articulated inertia of a finger link is 1e-6 of the unit): an exact cancellation
 CANCELLED = 1e-10
-#: orders tried again with the unsafe pivots found so far forbidden (see :func:`elimination`)
-PIVOT_ROUNDS = 6
+#: orders tried again with the unsafe pivots found so far forbidden (see :func:`elimination`).
+#: 0: a first order with an unsafe pivot is refused (the block keeps the dense solve).  The
+#: retried order of the 56-DOF robot (6 rounds) has no pivot near zero at rest, but pivots on
+#: finger inertias of 7e-7 next to entries of order 1: its q-double-dot differed from the Lagrange
+#: reference by 2.4e-8 (tolerance 1e-9) and its energy run stopped on a "singular" mass matrix at
+#: t = 0.76 s (tests/test_robot_crosscheck.py, tests/test_robots.py, slow), while the dense solve
+#: passes both.  A retry needs a measure of the order's stability before it is the default.
+PIVOT_ROUNDS = 0
 
 
 def _safe_order(blk, steps: list, flops: int) -> tuple[list, int] | None:
