@@ -1448,14 +1448,51 @@ class CModel:
         self._yb, self._y, self._yp = buf(self.ny)
         self._wb, _, self._wp = buf(nwork)
         self._python = None
+        # the extension of bondgraph.codegen.pycall, when built: the same C call on the same buffers,
+        # without ctypes; None: ctypes only (``_fast_wanted``: build it after enough ctypes calls)
+        from . import pycall
+
+        self._fast = pycall.caller_for(self) if pycall.enabled() else None
+        self._fast_wanted = self._fast is None and pycall.enabled()
 
     # ------------------------------------------------------------- calls
     def _load(self, x, u, p) -> None:
+        try:
+            ok = len(x) == self.nx and len(u) == self.nu and len(p) == self.np
+        except TypeError:  # a number
+            ok = False
+        if not ok:
+            self._check_sizes(x, u, p)
         self._x[:] = x
         self._u[:] = u
         self._p[:] = p
 
+    def _check_sizes(self, x, u, p) -> None:
+        """A clear ValueError for a wrong number of values (a bare number or a length-1 vector included)."""
+        for v, n, name, what in ((x, self.nx, "x", "state"), (u, self.nu, "u", "input"),
+                                 (p, self.np, "p", "parameter")):
+            k = np.size(v)
+            if k != n:
+                raise ValueError(f"{name} must have {n} values (one per {what}), not {k}")
+
+    def _want_fast(self) -> None:
+        """Count a ctypes call; after :data:`pycall.BUILD_AFTER` of them, switch to the extension."""
+        from . import pycall
+
+        if pycall.count_call():
+            self._fast_wanted = False
+            self._fast = pycall.caller_for(self, build=True)
+
     def derivatives(self, t, x, u, p) -> np.ndarray:
+        fast = self._fast
+        if fast is not None:
+            r = fast.derivatives(t, x, u, p)  # None: not plain float64 vectors, ctypes below
+            if r is not None:
+                if r.__class__ is int:
+                    self._raise(r, t)
+                return r
+        elif self._fast_wanted:
+            self._want_fast()
         self._load(x, u, p)
         rc = self._der_fn(t, self._xp, self._up, self._pp, self._dp, self._wp)
         if rc:
@@ -1499,6 +1536,15 @@ class CModel:
         return DX
 
     def outputs(self, t, x, u, p) -> np.ndarray:
+        fast = self._fast
+        if fast is not None:
+            r = fast.outputs(t, x, u, p)
+            if r is not None:
+                if r.__class__ is int:
+                    self._raise(r, t)
+                return r
+        elif self._fast_wanted:
+            self._want_fast()
         self._load(x, u, p)
         rc = self._out_fn(t, self._xp, self._up, self._pp, self._yp, self._wp)
         if rc:
