@@ -66,7 +66,7 @@ typedef struct {
 static int plain(PyObject *o, Py_ssize_t n)
 {
     PyArrayObject *a;
-    if (!PyArray_Check(o))
+    if (!PyArray_CheckExact(o))
         return 0;
     a = (PyArrayObject *)o;
     return PyArray_NDIM(a) == 1 && PyArray_DIM(a, 0) == n && PyArray_TYPE(a) == NPY_DOUBLE
@@ -97,11 +97,11 @@ static PyObject *call(Caller *self, PyObject *const *args, Py_ssize_t nargs, bg_
     if (!plain(args[1], self->nx) || !plain(args[2], self->nu) || !plain(args[3], self->np))
         Py_RETURN_NONE;
     if (self->nx)
-        memcpy(self->x, PyArray_DATA((PyArrayObject *)args[1]), (size_t)self->nx * sizeof(double));
+        memmove(self->x, PyArray_DATA((PyArrayObject *)args[1]), (size_t)self->nx * sizeof(double));
     if (self->nu)
-        memcpy(self->u, PyArray_DATA((PyArrayObject *)args[2]), (size_t)self->nu * sizeof(double));
+        memmove(self->u, PyArray_DATA((PyArrayObject *)args[2]), (size_t)self->nu * sizeof(double));
     if (self->np)
-        memcpy(self->p, PyArray_DATA((PyArrayObject *)args[3]), (size_t)self->np * sizeof(double));
+        memmove(self->p, PyArray_DATA((PyArrayObject *)args[3]), (size_t)self->np * sizeof(double));
     rc = fn(t, self->x, self->u, self->p, res, self->w);
     if (rc)
         return PyLong_FromLong(rc);
@@ -189,7 +189,9 @@ PyMODINIT_FUNC PyInit__bg_pycall(void)
 """
 
 _NAME = "_bg_pycall"
-_state: dict = {"module": None, "failed": None, "calls": 0}
+#: the loaded module, why it could not be had (per compiler command), the ctypes calls counted
+_state: dict = {"module": None, "failed": {}, "calls": 0}
+_PATHS: dict = {}
 
 
 def enabled() -> bool:
@@ -209,6 +211,13 @@ def _command() -> list[str] | None:
 
 
 def _path(cmd: list[str], folder: Path) -> Path:
+    key = (tuple(cmd), folder)
+    if key not in _PATHS:
+        _PATHS[key] = _key_path(cmd, folder)
+    return _PATHS[key]
+
+
+def _key_path(cmd: list[str], folder: Path) -> Path:
     exe = shutil.which(cmd[0]) or cmd[0]
     try:
         st = os.stat(exe)
@@ -257,32 +266,35 @@ def module(build: bool = False):
     """The loaded extension module, or None.
 
     ``build``: compile it now if no verified copy is in the cache (otherwise
-    only a cached copy is imported).  A failure is remembered for the process.
+    only a cached copy is imported).  A failure is remembered for the process
+    and compiler command (no second attempt).
     """
-    if _state["module"] is not None or _state["failed"] is not None or not enabled():
+    if _state["module"] is not None or not enabled():
         return _state["module"]
     from .. import cache
     from .c import _cache_dir
 
+    cmd = _command()
+    if cmd is None:
+        _state["failed"][None] = "no Python.h or NumPy headers"
+        return None
+    if tuple(cmd) in _state["failed"]:
+        return None
     try:
-        cmd = _command()
-        if cmd is None:
-            _state["failed"] = "no Python.h or NumPy headers"
-            return None
         so = _path(cmd, _cache_dir())
         if not cache.verify_file(so):
             if not build:
                 return None
             if shutil.which(cmd[0]) is None:
-                _state["failed"] = f"no compiler {cmd[0]}"
+                _state["failed"][tuple(cmd)] = f"no compiler {cmd[0]}"
                 return None
             _build(cmd, so)
             if not cache.verify_file(so):
-                _state["failed"] = "the built extension does not verify"
+                _state["failed"][tuple(cmd)] = "the built extension does not verify"
                 return None
         _state["module"] = _import(so)
     except (OSError, ImportError, subprocess.SubprocessError, ValueError) as e:
-        _state["failed"] = f"{type(e).__name__}: {e}"
+        _state["failed"][tuple(cmd)] = f"{type(e).__name__}: {e}"
     return _state["module"]
 
 
