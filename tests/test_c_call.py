@@ -289,3 +289,18 @@ def test_the_extension_is_built_signed_into_the_cache_folder(tmp_path):
     data[len(data) // 2] ^= 0xFF
     so.write_bytes(bytes(data))
     assert not cache.verify_file(so)  # a damaged copy is never imported
+
+
+def test_batch_pointers_from_the_extension_give_the_same_bits():
+    extension_or_skip()
+    system = system_of("rlc")  # linear: no warm starts, each row is one bare call
+    fast, slow, bare = models(system)
+    assert fast._addr is pycall.addr_function() is not pycall._ctypes_addr
+    pts = list(points(system, 6, seed=29))
+    t, _, u, p = pts[0]
+    X = np.array([q[1] for q in pts])
+    want = np.array([bare_call(bare, "der", t, x, u, p) for x in X])
+    for m in (fast, slow):
+        for tt in (t, np.float64(t), np.full(len(X), t)):
+            assert m.derivatives_batch(tt, X, u, p).tobytes() == want.tobytes()
+    assert fast.derivatives_batch(t, X[:0], u, p).shape == (0, len(system.states))

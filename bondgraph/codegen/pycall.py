@@ -40,7 +40,7 @@ from pathlib import Path
 
 import numpy as np
 
-__all__ = ["BUILD_AFTER", "enabled", "module", "caller_for", "count_call"]
+__all__ = ["BUILD_AFTER", "enabled", "module", "caller_for", "count_call", "addr_function"]
 
 #: ctypes calls (all models of the process together) after which the
 #: extension is built when no verified copy is in the cache.
@@ -167,7 +167,22 @@ static PyTypeObject CallerType = {
     .tp_methods = methods,
 };
 
-static struct PyModuleDef moduledef = {PyModuleDef_HEAD_INIT, "_bg_pycall", NULL, -1, NULL};
+static PyObject *addr(PyObject *mod, PyObject *a)
+{
+    (void)mod;
+    if (!PyArray_Check(a)) {
+        PyErr_SetString(PyExc_TypeError, "addr() takes a NumPy array");
+        return NULL;
+    }
+    return PyLong_FromVoidPtr(PyArray_DATA((PyArrayObject *)a));
+}
+
+static PyMethodDef functions[] = {
+    {"addr", addr, METH_O, "addr(a): the address of a NumPy array's data (a.ctypes.data, faster)"},
+    {NULL, NULL, 0, NULL}
+};
+
+static struct PyModuleDef moduledef = {PyModuleDef_HEAD_INIT, "_bg_pycall", NULL, -1, functions};
 
 PyMODINIT_FUNC PyInit__bg_pycall(void)
 {
@@ -296,6 +311,16 @@ def module(build: bool = False):
     except (OSError, ImportError, subprocess.SubprocessError, ValueError) as e:
         _state["failed"][tuple(cmd)] = f"{type(e).__name__}: {e}"
     return _state["module"]
+
+
+def _ctypes_addr(a: np.ndarray) -> int:
+    return a.ctypes.data
+
+
+def addr_function():
+    """``addr(a) -> a.ctypes.data`` for NumPy arrays: the extension's (about 20x faster) when loaded."""
+    mod = _state["module"]
+    return _ctypes_addr if mod is None else mod.addr
 
 
 def caller_for(model, build: bool = False):
