@@ -222,7 +222,7 @@ def _command() -> list[str] | None:
     np_include = np.get_include()
     if not os.path.isfile(os.path.join(np_include, "numpy", "arrayobject.h")):
         return None
-    return [cc, "-shared", "-fPIC", "-O2", "-std=c99", f"-I{include}", f"-I{np_include}"]
+    return [cc, "-shared", "-fPIC", "-O2", f"-I{include}", f"-I{np_include}"]
 
 
 def _path(cmd: list[str], folder: Path) -> Path:

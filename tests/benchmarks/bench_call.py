@@ -16,7 +16,10 @@ robots/mobile_manipulator.bg) it prints the best mean time per call, over
 * ``bare``: the ctypes call of ``bg_derivatives`` on the loaded buffers (no
   copies);
 * ``empty``: an empty C function of the same signature, called the same way
-  as ``bare`` (the cost of a ctypes call alone).
+  as ``bare`` (the cost of a ctypes call alone);
+* with ``pinocchio`` importable (not a project dependency): its ABA on the
+  model's tree from ``bondgraph export-urdf`` (as ``bench_scale.py`` does;
+  the mobile robots get a planar root and free wheels there).
 
 All cases alternate, so every ratio sees the same load.  The results of the
 old and new wrappers are checked to be bitwise equal first.
@@ -98,6 +101,25 @@ def old_wrappers(cm):
     return derivatives, outputs
 
 
+def aba_case(cases: dict, path: Path, rng) -> str | None:
+    """Add pinocchio's ABA on the model's tree (``bondgraph export-urdf``) when ``pinocchio`` imports."""
+    try:
+        import pinocchio as pin
+    except ImportError:
+        return None
+    try:
+        import bondgraph
+        from bondgraph.export.urdf import render_urdf, urdf_tree
+
+        pm = pin.buildModelFromXML(render_urdf(urdf_tree(bondgraph.load_model(path))))
+    except Exception as exc:  # noqa: BLE001 (no ABA figure for this model, say why)
+        return f"no pinocchio model from its URDF: {type(exc).__name__}: {exc}"
+    q = pin.integrate(pm, pin.neutral(pm), rng.uniform(-1, 1, pm.nv))
+    v, tau = (rng.uniform(-1, 1, pm.nv) for _ in range(2))
+    cases["aba"] = (pin.aba, (pm, pm.createData(), q, v, tau))
+    return f"pinocchio {pin.__version__}, nq = {pm.nq}, nv = {pm.nv}"
+
+
 def main() -> None:
     import bondgraph
     from bondgraph.codegen import pycall
@@ -141,10 +163,16 @@ def main() -> None:
             "old_out": (old_out, (0.0, x, u, p)),
             "out": (cm.outputs, (0.0, x, u, p)),
         }
+        note = aba_case(cases, ROOT / path, rng)
         best = interleaved(cases, repeat=args.repeat)
         us = {k: v * 1e6 for k, v in best.items()}
-        print(f"{path:32s} {len(x):3d} " + " ".join(f"{us[k]:7.2f}" for k in cases)
+        print(f"{path:32s} {len(x):3d} " + " ".join(f"{us[k]:7.2f}" for k in cases if k != "aba")
               + f"  {us['old'] / us['der']:.2f}x", flush=True)
+        if "aba" in us:
+            print(f"    pinocchio ABA {us['aba']:.2f} us ({note}): old / ABA {us['old'] / us['aba']:.2f},"
+                  f" der / ABA {us['der'] / us['aba']:.2f}, bare / ABA {us['bare'] / us['aba']:.2f}")
+        elif note:
+            print(f"    {note}")
     print("load average " + " ".join(f"{v:.2f}" for v in os.getloadavg()))
 
 
