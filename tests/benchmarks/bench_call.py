@@ -113,7 +113,7 @@ def aba_case(cases: dict, path: Path, rng) -> str | None:
 
         pm = pin.buildModelFromXML(render_urdf(urdf_tree(bondgraph.load_model(path))))
     except Exception as exc:  # noqa: BLE001 (no ABA figure for this model, say why)
-        return f"no pinocchio model from its URDF: {type(exc).__name__}: {exc}"
+        return f"no pinocchio model from its URDF: {type(exc).__name__}: {str(exc).splitlines()[0][:150]}"
     q = pin.integrate(pm, pin.neutral(pm), rng.uniform(-1, 1, pm.nv))
     v, tau = (rng.uniform(-1, 1, pm.nv) for _ in range(2))
     cases["aba"] = (pin.aba, (pm, pm.createData(), q, v, tau))
