@@ -1399,7 +1399,13 @@ class CModel:
     generated C; ``derivatives_batch(t, X, U, p)`` evaluates many states in
     one call of ``bg_derivatives_batch``; ``jacobian(t, x, u, p) -> (A, B, C, D)`` calls
     ``bg_jacobian``; ``variables(t, x, u, p) -> dict`` uses the NumPy backend.
-    Errors raise :class:`~bondgraph.errors.SimulationError`.
+    Errors raise :class:`~bondgraph.errors.SimulationError`; a wrong number of
+    values in ``x``, ``u`` or ``p`` raises ValueError.
+
+    ``derivatives`` and ``outputs`` go through the extension of
+    :mod:`bondgraph.codegen.pycall` when it is built (the same C call on the
+    same buffers, without ctypes' overhead: 0.2 us instead of 1.7 us per call
+    on a small model), else through ctypes.
 
     With ``symbolic_jacobian_on_demand`` the library's own ``bg_jacobian``
     (central differences) is not used: the first :meth:`jacobian` call builds

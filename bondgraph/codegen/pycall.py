@@ -308,7 +308,7 @@ def module(build: bool = False):
                 _state["failed"][tuple(cmd)] = "the built extension does not verify"
                 return None
         _state["module"] = _import(so)
-    except (OSError, ImportError, subprocess.SubprocessError, ValueError) as e:
+    except Exception as e:  # noqa: BLE001 (whatever goes wrong, the ctypes path stays: silently)
         _state["failed"][tuple(cmd)] = f"{type(e).__name__}: {e}"
     return _state["module"]
 
