@@ -304,3 +304,15 @@ def test_batch_pointers_from_the_extension_give_the_same_bits():
         for tt in (t, np.float64(t), np.full(len(X), t)):
             assert m.derivatives_batch(tt, X, u, p).tobytes() == want.tobytes()
     assert fast.derivatives_batch(t, X[:0], u, p).shape == (0, len(system.states))
+
+
+def test_jacobian_is_the_same_with_and_without_the_extension():
+    extension_or_skip()
+    system = system_of("rlc")
+    fast = compile_c_model(system, jacobian=True)
+    slow = CModel(system, fast.library, fast.source)
+    slow._fast, slow._fast_wanted, slow._addr = None, False, pycall._ctypes_addr
+    assert fast._addr is not slow._addr
+    for t, x, u, p in points(system, 3, seed=31):
+        for a, b in zip(fast.jacobian(t, x, u, p), slow.jacobian(t, x, u, p)):
+            assert a.tobytes() == b.tobytes() and a.shape == b.shape

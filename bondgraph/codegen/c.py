@@ -1573,7 +1573,8 @@ class CModel:
         self._load(x, u, p)
         nx, nu, ny = self.nx, self.nu, self.ny
         mats = [np.zeros((nx, nx)), np.zeros((nx, nu)), np.zeros((ny, nx)), np.zeros((ny, nu))]
-        ptrs = [m.ctypes.data if m.size else None for m in mats]
+        addr = self._addr  # a.ctypes.data
+        ptrs = [addr(m) if m.size else None for m in mats]
         rc = self._lib.bg_jacobian(t, self._xp, self._up, self._pp, *ptrs, self._wp)
         if rc:
             self._raise(rc, t)
