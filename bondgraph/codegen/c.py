@@ -63,7 +63,7 @@ from sympy.printing.precedence import PRECEDENCE
 from ..equations import Assign, Block, EquationSystem
 from ..errors import SimulationError
 from ..model import t as TIME
-from . import blocksolve
+from . import blocksolve, template
 from .python import emit_tangents
 from .jacobian import BlockSensitivity, jacobian_program, ordered_jacobian
 from .layout import Layout
@@ -752,11 +752,12 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
         else:
             em.step(st)
     _check_flushed(em, name)
+    em.lines, n_tw, _ = template.rewrite(em.lines) if template.enabled() else (em.lines, 0, None)
     sig = _SIG.format(extra="".join(f"double *BG__RESTRICT {o}, " for o in outs))
     prologue = "    (void)t; (void)x; (void)u; (void)p; (void)work;"
     if not chunked:
         body = [f"int {name}{sig}", "{", prologue] + head + em.lines + tail + ["    return BG_OK;", "}"]
-        return ["\n".join(body)], em.work
+        return ["\n".join(body).replace(template.BASE, str(em.work))], em.work + n_tw
     items, far = _far_to_memory(em.lines, em.tangents, chunk_lines)
     em.tangents += far
     chunks, used = _split_items(items, chunk_lines)
@@ -777,7 +778,8 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     main = protos + [f"int {name}{sig}", "{", prologue] + head + ["    int rc_;"]
     main += [f"    if ((rc_ = bg__{name[3:]}_{i}({args}))) return rc_;" for i in range(len(chunks))]
     main += tail + ["    return BG_OK;", "}"]
-    return ["\n".join(main)] + parts, max(em.work, voff + len(slots) + em.tangents)
+    end = max(em.work, voff + len(slots) + em.tangents)
+    return [t.replace(template.BASE, str(end)) for t in ["\n".join(main)] + parts], end + n_tw
 
 
 def _reads(st) -> set:
