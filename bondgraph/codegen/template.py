@@ -232,11 +232,18 @@ def _index(expr_base: str, seq: list[int], table: list) -> str:
     return f"{expr_base}[I_[i_][{len(table) - 1}]]"
 
 
+_LOCAL = re.compile(r"\b(?:v\d+|b\d+pd\d+|b\d+_[a-z]+\d+(?:_\d+)?)\b")
+
+
 def rewrite(items: list[str], runs: list | None = None) -> tuple[list[str], int, list]:
     """``items`` with every run of :func:`find_runs` written as one loop.
 
-    Returns (new items, number of template slots in ``work`` from ``@TW@`` on,
-    the runs used).
+    Every local that crosses a loop (an output of a copy read outside it, or a
+    local of a plain item read by a copy) gets a template slot: its defining
+    item stores it there (``work[@TW@ + s] = ...``) and every plain item reads
+    it from there, so no copy-in or copy-out statements are needed.  Returns
+    (new items, number of template slots in ``work`` from ``@TW@`` on, the
+    runs used).
     """
     parsed = _parse_all(items)
     if runs is None:
@@ -245,24 +252,13 @@ def rewrite(items: list[str], runs: list | None = None) -> tuple[list[str], int,
         return items, 0, []
     readers: dict = {}
     for i, it in enumerate(items):
-        for mt in NAME.finditer(it):
-            if mt.group(1) is None:
-                readers.setdefault(mt.group(0), []).append(i)
-    in_run = np.full(len(items), -1, dtype=np.int64)
-    for r, (a, p, k) in enumerate(runs):
-        in_run[a:a + k * p] = r
+        for mt in _LOCAL.finditer(it):
+            readers.setdefault(mt.group(0), []).append(i)
     slots: dict = {}  # local -> its template slot (its value lives in work[@TW@ + slot])
-    nslots = 0
-    looped: set = set()  # locals defined inside a loop (no C local any more)
-    out: list[str] = []
-    pos = 0
-    W = f"work[{BASE} + "
-    for r, (a, p, k) in enumerate(runs):
-        out.extend(items[pos:a])
-        pos = a + k * p
+    plans = []
+    for a, p, k in runs:
         forms = [canonical(parsed[a + j * p: a + (j + 1) * p]) for j in range(k)]
-        text0, ext0, floats0, defs0 = forms[0]
-        # outputs: definitions read outside their own copy (by any copy)
+        defs0 = forms[0][3]
         outs = []
         for d in range(len(defs0)):
             for j in range(k):
@@ -272,70 +268,81 @@ def rewrite(items: list[str], runs: list | None = None) -> tuple[list[str], int,
                     break
         for j in range(k):
             for d in outs:
-                slots[forms[j][3][d]] = nslots
-                nslots += 1
-                looped.add(forms[j][3][d])
-        pre = []
-        table: list = []
-        operand: dict = {}
-        for e, (_, tag) in enumerate(ext0):
-            kind = tag.split(":")[1]
-            names = [f[1][e][0] for f in forms]
-            if kind == "L":
-                seq = []
-                for n in names:
-                    if n not in slots:
-                        slots[n] = nslots
-                        nslots += 1
-                        pre.append(f"    work[{BASE} + {slots[n]}] = {n};")
-                    seq.append(slots[n])
-                operand[tag.split(":")[0]] = _index(f"W_", seq, table)
-            else:
-                seq = [int(n[n.index("[") + 1:-1]) for n in names]
-                operand[tag.split(":")[0]] = _index(kind, seq, table)
-        same_floats = all(f[2] == floats0 for f in forms)
-        ftab = [] if same_floats else [f[2] for f in forms]
-        body = []
-        ci = [0]
-        local = {f"@d{d}": f"tq{d}_" for d in range(len(defs0))}
+                slots[forms[j][3][d]] = len(slots)
+        for e, (_, tag) in enumerate(forms[0][1]):
+            if tag.endswith(":L"):
+                for f in forms:
+                    slots.setdefault(f[1][e][0], len(slots))
+        plans.append((a, p, k, forms, outs))
 
-        def fill(s: str) -> str:
-            def lit(m):
-                j = ci[0]
-                ci[0] += 1
-                return floats0[j] if same_floats else f"K_[i_][{j}]"
-            s = re.sub(r"@c", lit, s)
-            return re.sub(r"@[de]\d+(?::\w+)?", lambda m: local.get(m.group(0)) or operand[m.group(0).split(":")[0]], s)
+    def mem(text: str) -> str:
+        return _LOCAL.sub(lambda m: f"work[{BASE} + {slots[m.group(0)]}]" if m.group(0) in slots else m.group(0),
+                          text)
 
-        outset = set(outs)
-        for line in text0.split("\n"):
-            if "<=" in line and not line.startswith("@d"):
-                lhs, rhs = line.split("<=", 1)
-                body.append(f"        {fill(lhs)} = {fill(rhs)};")
+    out: list[str] = []
+    pos = 0
+    for a, p, k, forms, outs in plans:
+        for it in items[pos:a]:
+            m = _DEF.match(it) if "\n" not in it else None
+            if m and m.group(1) in slots:
+                out.append(f"    work[{BASE} + {slots[m.group(1)]}] = {mem(m.group(2))};")
             else:
-                lhs, rhs = line.split("=", 1)
-                d = int(lhs[2:])
-                body.append(f"        const double tq{d}_ = {fill(rhs)};")
-                if d in outset:
-                    oseq = [slots[f[3][d]] for f in forms]
-                    body.append(f"        {_index('W_', oseq, table)} = tq{d}_;")
-        head = []
-        if table:
-            rows = ", ".join("{" + ", ".join(str(t[j]) for t in table) + "}" for j in range(k))
-            head.append(f"static const int I_[{k}][{len(table)}] = {{{rows}}};")
-        if ftab:
-            rows = ", ".join("{" + ", ".join(f) + "}" for f in ftab)
-            head.append(f"static const double K_[{k}][{len(floats0)}] = {{{rows}}};")
-        loop = [f"    {{ /* template: {k} copies of {p} items */ " + " ".join(head),
-                f"    double *W_ = work + {BASE}; (void)W_;",
-                f"    for (int i_ = 0; i_ < {k}; ++i_) {{"] + body + ["    } }"]
-        out.extend(pre)
-        out.append("\n".join(loop))
-        # plain items after the loop that read its outputs load them back
-        for j in range(k):
-            for d in outs:
-                n = forms[j][3][d]
-                if any(in_run[i] != r and (in_run[i] < 0) for i in readers.get(n, ()) if i >= pos):
-                    out.append(f"    const double {n} = work[{BASE} + {slots[n]}];")
-    out.extend(items[pos:])
-    return out, nslots, runs
+                out.append(mem(it))
+        pos = a + k * p
+        out.append(_loop(p, k, forms, outs, slots))
+    for it in items[pos:]:
+        m = _DEF.match(it) if "\n" not in it else None
+        if m and m.group(1) in slots:
+            out.append(f"    work[{BASE} + {slots[m.group(1)]}] = {mem(m.group(2))};")
+        else:
+            out.append(mem(it))
+    return out, len(slots), runs
+
+
+def _loop(p: int, k: int, forms: list, outs: list, slots: dict) -> str:
+    """The loop over the k copies of a run (one item)."""
+    text0, ext0, floats0, defs0 = forms[0]
+    table: list = []
+    operand: dict = {}
+    for e, (_, tag) in enumerate(ext0):
+        key, kind = tag.split(":")
+        names = [f[1][e][0] for f in forms]
+        if kind == "L":
+            operand[key] = _index("W_", [slots[n] for n in names], table)
+        else:
+            operand[key] = _index(kind, [int(n[n.index("[") + 1:-1]) for n in names], table)
+    same_floats = all(f[2] == floats0 for f in forms)
+    ci = [0]
+    local = {f"@d{d}": f"tq{d}_" for d in range(len(defs0))}
+
+    def lit(m):
+        j = ci[0]
+        ci[0] += 1
+        return floats0[j] if same_floats else f"K_[i_][{j}]"
+
+    def fill(s: str) -> str:
+        s = re.sub(r"@c", lit, s)
+        return re.sub(r"@[de]\d+(?::\w+)?", lambda m: local.get(m.group(0)) or operand[m.group(0).split(":")[0]], s)
+
+    body = []
+    outset = set(outs)
+    for line in text0.split("\n"):
+        if not line.startswith("@d"):
+            lhs, rhs = line.split("<=", 1)
+            body.append(f"        {fill(lhs)} = {fill(rhs)};")
+        else:
+            lhs, rhs = line.split("=", 1)
+            d = int(lhs[2:])
+            body.append(f"        const double tq{d}_ = {fill(rhs)};")
+            if d in outset:
+                body.append(f"        {_index('W_', [slots[f[3][d]] for f in forms], table)} = tq{d}_;")
+    head = []
+    if table:
+        rows = ", ".join("{" + ", ".join(str(t[j]) for t in table) + "}" for j in range(k))
+        head.append(f"static const int I_[{k}][{len(table)}] = {{{rows}}};")
+    if not same_floats:
+        rows = ", ".join("{" + ", ".join(f[2]) + "}" for f in forms)
+        head.append(f"static const double K_[{k}][{len(floats0)}] = {{{rows}}};")
+    return "\n".join([f"    {{ /* template: {k} copies of {p} items */ " + " ".join(head),
+                      f"    double *W_ = work + {BASE}; (void)W_;",
+                      f"    for (int i_ = 0; i_ < {k}; ++i_) {{"] + body + ["    } }"])

@@ -32,19 +32,10 @@ import sys
 import time
 from pathlib import Path
 
-import numpy as np
-
 ROOT = Path(__file__).resolve().parents[2]
 if __name__ == "__main__":
     sys.path.insert(0, str(ROOT))
     sys.path.insert(0, str(ROOT / "tests" / "benchmarks"))
-
-#: a float literal as the C printer writes it (``_c_double``/sympy): digits with a point or exponent
-FLOAT = re.compile(r"(?<![\w.])(?:\d+\.\d*|\.\d+|\d+(?=[eE]))(?:[eE][-+]?\d+)?")
-#: names that are program values: C locals of the emitter and array elements
-NAME = re.compile(r"\b(?:v\d+|b\d+pd\d+|b\d+_[a-z]+\d+(?:_\d+)?)\b|\b[A-Za-z_]\w*\[\d+\]")
-DEF = re.compile(r"\s*(?:const )?double (\w+) = ")
-
 
 def capture_items(system) -> dict:
     """{function name: its list of items}, as ``generate_c(system, jacobian=False)`` emits them."""
@@ -65,134 +56,44 @@ def capture_items(system) -> dict:
     return got
 
 
-def shape(item: str) -> str:
-    s = FLOAT.sub("F", item)
-    s = NAME.sub(lambda m: "L" if "[" not in m.group(0) else m.group(0).split("[")[0] + "[]", s)
-    return s
-
-
-def canonical(items: list[str]) -> tuple[str, list[str], list[str]]:
-    """(canonical text, external names by first appearance, float literals in order) of a run."""
-    defined: dict = {}
-    ext: dict = {}
-    floats: list = []
-    out = []
-    for it in items:
-        m = DEF.match(it) if "\n" not in it else None
-        body = it[m.end():] if m else it
-
-        def name(mt):
-            n = mt.group(0)
-            if n in defined:
-                return defined[n]
-            if n not in ext:
-                ext[n] = f"@e{len(ext)}"
-            return ext[n]
-
-        def flt(mt):
-            floats.append(mt.group(0))
-            return "@c"
-
-        body = NAME.sub(name, FLOAT.sub(flt, body))
-        if m:
-            defined[m.group(1)] = f"@d{len(defined)}"
-            out.append(f"D{defined[m.group(1)]}={body}")
-        else:
-            out.append(body)
-    return "\n".join(out), list(ext), floats
-
-
-def _candidates(s: np.ndarray, free: np.ndarray, max_period: int, lo: int = 0, hi: int | None = None):
-    """Tandem repeats (cover, start, period, copies) of shapes ``s`` inside the free range [lo, hi)."""
-    hi = len(s) if hi is None else hi
-    out = []
-    for p in range(1, min(max_period, (hi - lo) // 2) + 1):
-        seg = s[lo:hi]
-        fr = free[lo:hi]
-        eq = (seg[:-p] == seg[p:]) & fr[:-p] & fr[p:]
-        if not eq.any():
-            continue
-        d = np.diff(np.concatenate(([0], eq.astype(np.int8), [0])))
-        for a, b in zip(np.flatnonzero(d == 1), np.flatnonzero(d == -1)):
-            k = (b - a + p) // p
-            if k >= 2:
-                out.append((k * p, lo + int(a), p, int(k)))
-    return out
-
-
-def templates(items: list[str], max_period: int = 600, min_items: int = 2) -> list[dict]:
-    """Greedy cover of ``items`` by tandem repeats of isomorphic runs (see the module docstring)."""
-    import heapq
-
-    shapes = [shape(it) for it in items]
-    ids: dict = {}
-    s = np.array([ids.setdefault(x, len(ids)) for x in shapes], dtype=np.int64)
-    n = len(s)
-    free = np.ones(n, dtype=bool)
-    heap = [(-c, a, p, k) for c, a, p, k in _candidates(s, free, max_period)]
-    heapq.heapify(heap)
-    found = []
-    while heap:
-        c, a, p, k = heapq.heappop(heap)
-        if -c < min_items:
-            break
-        if not free[a:a + k * p].all():
-            # shrink to the longest free stretch of whole copies and try again later
-            best = None
-            j = 0
-            while j < k:
-                if free[a + j * p: a + (j + 1) * p].all():
-                    j0 = j
-                    while j < k and free[a + j * p: a + (j + 1) * p].all():
-                        j += 1
-                    if j - j0 >= 2 and (best is None or j - j0 > best[1]):
-                        best = (j0, j - j0)
-                else:
-                    j += 1
-            if best:
-                heapq.heappush(heap, (-best[1] * p, a + best[0] * p, p, best[1]))
-            continue
-        forms = [canonical(items[a + j * p: a + (j + 1) * p]) for j in range(k)]
-        runs, cur = [], [0]
-        for j in range(1, k):
-            if forms[j][0] == forms[cur[-1]][0]:
-                cur.append(j)
-            else:
-                runs.append(cur)
-                cur = [j]
-        runs.append(cur)
-        run = max(runs, key=len)
-        if len(run) < k:  # not all copies isomorphic: retry with the best consecutive run
-            if len(run) >= 2:
-                heapq.heappush(heap, (-len(run) * p, a + run[0] * p, p, len(run)))
-            continue
-        free[a:a + k * p] = False
-        consts = {tuple(f[2]) for f in forms}
-        found.append({"start": a, "period": p, "copies": k, "items": k * p,
-                      "lines": sum(it.count("\n") + 1 for it in items[a:a + k * p]),
-                      "externals": len(forms[0][1]), "floats": len(forms[0][2]),
-                      "distinct_constants": len(consts)})
-    return found
-
-
 def report(label: str, items: list[str], show: int) -> dict:
+    """Coverage by all tandem repeats (analysis: every period, no minimum) and by the loops
+    :func:`bondgraph.codegen.template.rewrite` writes (its defaults)."""
+    from bondgraph.codegen import template as tp
+
     t0 = time.process_time()
-    found = templates(items)
-    cov = sum(f["items"] for f in found)
+    parsed = tp._parse_all(items)
+    runs = tp.find_runs(items, parsed=parsed, min_items=2, min_period=1)
+    cpu = time.process_time() - t0
+    n = len(items)
     lines = sum(it.count("\n") + 1 for it in items)
-    covl = sum(f["lines"] for f in found)
-    body = sum(f["period"] for f in found)  # items a per-template emission keeps
-    rec = {"model": label, "items": len(items), "lines": lines, "covered_items": cov, "covered_lines": covl,
-           "templates": len(found), "template_items": body,
-           "after_items": len(items) - cov + body, "cpu": time.process_time() - t0}
-    print(f"{label}: {len(items)} items ({lines} lines); covered by {len(found)} repeated templates: "
-          f"{cov} items ({100 * cov / max(1, len(items)):.1f}%), {covl} lines ({100 * covl / max(1, lines):.1f}%); "
-          f"template bodies {body} items -> a per-template program of about {rec['after_items']} items "
-          f"({rec['cpu']:.1f} s)")
-    for f in sorted(found, key=lambda f: -f["items"])[:show]:
-        print(f"    at item {f['start']:6d}: {f['copies']:3d} copies x {f['period']:4d} items, "
-              f"{f['externals']} names in, {f['floats']} floats, {f['distinct_constants']} distinct constant sets")
-    return rec
+    templatable = sum(pa is not None for pa in parsed)
+    cov = sum(p * k for _, p, k in runs)
+    body = sum(p for _, p, _ in runs)
+    print(f"{label}: {n} items ({lines} lines), {templatable} one-line statements ({100 * templatable / n:.1f}%); "
+          f"{len(runs)} repeated runs cover {cov} items ({100 * cov / n:.1f}%); their bodies: {body} items, "
+          f"so one loop per run leaves about {n - cov + body} items ({100 * (n - cov + body) / n:.1f}%) "
+          f"[{cpu:.1f} s]")
+    buckets = [(1, 1), (2, 9), (10, 99), (100, 10 ** 9)]
+    parts = []
+    for lo, hi in buckets:
+        sel = [(a, p, k) for a, p, k in runs if lo <= p <= hi]
+        parts.append(f"period {lo}-{hi if hi < 10 ** 9 else 'inf'}: {len(sel)} runs, "
+                     f"{sum(p * k for _, p, k in sel)} items ({100 * sum(p * k for _, p, k in sel) / n:.1f}%)")
+    print("    " + "; ".join(parts))
+    for a, p, k in sorted(runs, key=lambda r: -r[1] * r[2])[:show]:
+        form = tp.canonical(parsed[a:a + p])
+        nfl = {tuple(tp.canonical(parsed[a + j * p:a + (j + 1) * p])[2]) for j in range(k)}
+        print(f"    at item {a:6d}: {k:3d} copies x {p:4d} items, {len(form[1])} operands in, "
+              f"{len(form[2])} floats, {len(nfl)} distinct constant vectors")
+    t0 = time.process_time()
+    new, nslots, used = tp.rewrite(items)
+    newlines = sum(it.count("\n") + 1 for it in new)
+    print(f"    rewrite (MIN_ITEMS={tp.MIN_ITEMS}, MIN_PERIOD={tp.MIN_PERIOD}): {len(used)} loops over "
+          f"{sum(p * k for _, p, k in used)} items; {lines} -> {newlines} lines, {nslots} work slots "
+          f"[{time.process_time() - t0:.1f} s]")
+    return {"model": label, "items": n, "lines": lines, "covered": cov, "body": body, "runs": len(runs),
+            "new_lines": newlines}
 
 
 def main() -> None:
