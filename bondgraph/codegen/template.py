@@ -2,7 +2,7 @@
 
 Stage: rewrites the function-scope items of one C function of the C backend
 (:func:`bondgraph.codegen.c._function`, before chunking) and returns the new
-items.  Used only when :data:`ENABLED` (``$BONDGRAPH_C_TEMPLATE=1``).
+items.  Used only when :func:`enabled` (``$BONDGRAPH_C_TEMPLATE=1``, or :data:`ENABLED`).
 
 A model built of identical components gives a program in which runs of
 consecutive statements repeat up to the names of their values and their
@@ -42,8 +42,8 @@ import numpy as np
 
 __all__ = ["ENABLED", "enabled", "rewrite", "canonical", "shape", "tandem_repeats", "BASE"]
 
-#: whether the C backend writes repeated runs as loops (``$BONDGRAPH_C_TEMPLATE=1``)
-ENABLED = os.environ.get("BONDGRAPH_C_TEMPLATE", "").strip() == "1"
+#: whether the C backend writes repeated runs as loops when ``$BONDGRAPH_C_TEMPLATE`` is not set
+ENABLED = False
 #: a run is looped only if copies x period is at least this many items
 MIN_ITEMS = 8
 #: ... and its period at least this many items (period-1 runs need an index per operand per copy)
@@ -66,7 +66,9 @@ _WORDS = frozenset({"t", "NAN", "INFINITY"})
 
 
 def enabled() -> bool:
-    return ENABLED
+    """``$BONDGRAPH_C_TEMPLATE`` when set (``1``: on, anything else: off), else :data:`ENABLED`."""
+    env = os.environ.get("BONDGRAPH_C_TEMPLATE", "").strip()
+    return env == "1" if env else ENABLED
 
 
 def shape(item: str) -> str:
