@@ -155,9 +155,15 @@ def tandem_repeats(keys: np.ndarray, free: np.ndarray, max_period: int):
     return out
 
 
-def find_runs(items: list[str], *, min_items: int = MIN_ITEMS, min_period: int = MIN_PERIOD,
-              max_period: int = MAX_PERIOD, parsed: list | None = None) -> list[tuple[int, int, int]]:
-    """Non-overlapping runs (start, period, copies) of isomorphic copies, greedily by items covered."""
+def find_runs(items: list[str], *, min_items: int | None = None, min_period: int | None = None,
+              max_period: int | None = None, parsed: list | None = None) -> list[tuple[int, int, int]]:
+    """Non-overlapping runs (start, period, copies) of isomorphic copies, greedily by items covered.
+
+    The limits default to :data:`MIN_ITEMS`, :data:`MIN_PERIOD`, :data:`MAX_PERIOD` (read at the call).
+    """
+    min_items = MIN_ITEMS if min_items is None else min_items
+    min_period = MIN_PERIOD if min_period is None else min_period
+    max_period = MAX_PERIOD if max_period is None else max_period
     if parsed is None:
         parsed = _parse_all(items)
     ids: dict = {}
