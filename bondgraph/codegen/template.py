@@ -31,6 +31,13 @@ for every value: the derivatives are bitwise equal to the unrolled program's
 and one-line stores into ``work``, ``dx`` or ``y`` whose operands are
 double locals, arrays of the contract or literals take part; everything else
 (braced blocks, flags, comments) stays as it is and cuts runs.
+
+Measured (docs/benchmarks.md, "Per-kind code (issue 9)"): on the identical
+chains N = 32 / 64 the C halves (36.5 k to 17.0 k lines, 76.0 k to 37.6 k),
+so do gcc's time and the machine code (1.83 MB to 0.90 MB at N = 64), and
+the right-hand side is 1.4x / 2.0-2.5x faster (2.40x pinocchio's ABA at N = 64
+instead of 4.69x); for N <= 16 and ``robots/mobile_manipulator.bg`` (whose
+repeats are short) it changes nothing beyond noise.  Hence off by default.
 """
 from __future__ import annotations
 
@@ -45,8 +52,11 @@ __all__ = ["ENABLED", "enabled", "rewrite", "canonical", "shape", "tandem_repeat
 #: whether the C backend writes repeated runs as loops when ``$BONDGRAPH_C_TEMPLATE`` is not set
 ENABLED = False
 #: a run is looped only if copies x period is at least this many items
+#: (chain N = 64, docs/benchmarks.md "Per-kind code": period >= 2 and >= 8 items 57.9 us;
+#: period >= 1: 61.1 us, >= 1 and >= 4 items: 59.9 us; >= 3 and >= 16 items: 65.8 us; unrolled 126.8 us)
 MIN_ITEMS = 8
-#: ... and its period at least this many items (period-1 runs need an index per operand per copy)
+#: ... and its period at least this many items (period-1 runs, the LU row updates of the
+#: structured solve, need an index per operand per copy: as much data as the code they replace)
 MIN_PERIOD = 2
 #: the longest period searched
 MAX_PERIOD = 600
