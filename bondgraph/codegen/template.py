@@ -166,7 +166,8 @@ def tandem_repeats(keys: np.ndarray, free: np.ndarray, max_period: int):
 
 
 def find_runs(items: list[str], *, min_items: int | None = None, min_period: int | None = None,
-              max_period: int | None = None, parsed: list | None = None) -> list[tuple[int, int, int]]:
+              max_period: int | None = None, parsed: list | None = None,
+              memo: dict | None = None) -> list[tuple[int, int, int]]:
     """Non-overlapping runs (start, period, copies) of isomorphic copies, greedily by items covered.
 
     The limits default to :data:`MIN_ITEMS`, :data:`MIN_PERIOD`, :data:`MAX_PERIOD` (read at the call).
@@ -176,6 +177,7 @@ def find_runs(items: list[str], *, min_items: int | None = None, min_period: int
     max_period = MAX_PERIOD if max_period is None else max_period
     if parsed is None:
         parsed = _parse_all(items)
+    memo = {} if memo is None else memo  # (start, period) -> canonical form of that copy
     ids: dict = {}
     keys = np.array([ids.setdefault(shape(it) if pa is not None else ("opaque", i), len(ids))
                      for i, (it, pa) in enumerate(zip(items, parsed))], dtype=np.int64)
@@ -202,7 +204,7 @@ def find_runs(items: list[str], *, min_items: int | None = None, min_period: int
             if best:
                 heapq.heappush(heap, (-best[1] * p, a + best[0] * p, p, best[1]))
             continue
-        texts = [canonical(parsed[a + j * p: a + (j + 1) * p])[0] for j in range(k)]
+        texts = [_form(parsed, a + j * p, p, memo)[0] for j in range(k)]
         groups, cur = [], [0]
         for j in range(1, k):
             if texts[j] == texts[cur[-1]]:
@@ -220,6 +222,13 @@ def find_runs(items: list[str], *, min_items: int | None = None, min_period: int
         if "@e" in texts[0]:  # copies of constants only: nothing to gain, gcc folds them
             runs.append((a, p, k))
     return sorted(runs)
+
+
+def _form(parsed: list, start: int, p: int, memo: dict):
+    key = (start, p)
+    if key not in memo:
+        memo[key] = canonical(parsed[start:start + p])
+    return memo[key]
 
 
 def _parse_all(items: list[str]) -> list:
@@ -264,8 +273,9 @@ def rewrite(items: list[str], runs: list | None = None) -> tuple[list[str], int,
     runs used).
     """
     parsed = _parse_all(items)
+    memo: dict = {}
     if runs is None:
-        runs = find_runs(items, parsed=parsed)
+        runs = find_runs(items, parsed=parsed, memo=memo)
     if not runs:
         return items, 0, []
     readers: dict = {}
@@ -275,7 +285,7 @@ def rewrite(items: list[str], runs: list | None = None) -> tuple[list[str], int,
     slots: dict = {}  # local -> its template slot (its value lives in work[@TW@ + slot])
     plans = []
     for a, p, k in runs:
-        forms = [canonical(parsed[a + j * p: a + (j + 1) * p]) for j in range(k)]
+        forms = [_form(parsed, a + j * p, p, memo) for j in range(k)]
         defs0 = forms[0][3]
         outs = []
         for d in range(len(defs0)):
