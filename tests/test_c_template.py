@@ -119,7 +119,7 @@ def test_different_links_chunked_structured(monkeypatch):
 
 @pytest.mark.slow
 def test_mobile_manipulator(monkeypatch):
-    """The 18-DOF robot (about 30 s of gcc CPU for the two builds)."""
+    """The 18-DOF robot: two builds of about 4 s of gcc CPU each, 30-70 s wall under load."""
     import bondgraph
 
     system = derive_equations(assign_causality(bondgraph.load_model(ROOT / "robots" / "mobile_manipulator.bg")))

@@ -47,7 +47,7 @@ import re
 
 import numpy as np
 
-__all__ = ["ENABLED", "enabled", "rewrite", "canonical", "shape", "tandem_repeats", "BASE"]
+__all__ = ["ENABLED", "enabled", "rewrite", "find_runs", "canonical", "shape", "tandem_repeats", "BASE"]
 
 #: whether the C backend writes repeated runs as loops when ``$BONDGRAPH_C_TEMPLATE`` is not set
 ENABLED = False
