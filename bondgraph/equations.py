@@ -1176,6 +1176,7 @@ class _Builder:
                 self.add(sp.Symbol(f"out:{n}", real=True), ex, "assign", f"output {o.name}")
                 outputs.append((n, ex, o.unit))
         inputs_by_sym = {i.symbol: i.name for i in m.inputs.values()}
+        forward_copies(self.eqs)
         try:
             program = sort_equations(self.eqs, self.known_symbols())
         except EquationError as err:
@@ -1309,6 +1310,68 @@ def _unvec(v: list) -> Any:
 
 
 # ================================================================ sorting
+#: Numbers that :func:`forward_copies` never substitutes (sympy would fold them into other infinities)
+_NOT_FORWARDED = (sp.nan, sp.oo, -sp.oo, sp.zoo)
+
+
+def _forwardable(eq: Equation):
+    """The value of a copy ``v = w`` or a constant ``v = 2.5``, else None."""
+    e = eq.expr
+    if e.is_Symbol:
+        return e if e != eq.owner else None
+    if e.is_Number and e not in _NOT_FORWARDED:
+        return e
+    return None
+
+
+def forward_copies(eqs: list[Equation]) -> int:
+    """Replace every use of a copy ``v = w`` or a numeric constant ``v = c`` by ``w`` or ``c``, in place.
+
+    Junctions and transformers with a unit ratio make many bond variables
+    copies of one another, and fixed sources and constant matrix entries
+    make numeric ones (``v = 0.0``).  Used as symbols, they cost at every
+    evaluation what the arithmetic of the constant would not: a product by a
+    variable that holds 0 (which C compilers may not fold: ``0.0 * x`` is
+    ``-0.0`` or NaN for some ``x``), a copy in every tangent direction of an
+    algebraic loop (in memory, for the split functions' ``G``), and an edge
+    of the equation graph that makes loops look larger than they are.
+
+    Each such equation stays (its variable is still computed, for outputs,
+    ``variables()`` and tests); only the expressions that use it read the
+    value instead, and sympy folds ``0 * x`` and ``x + 0`` away.  A consumer
+    that becomes a copy or a constant is forwarded in turn.  The values are
+    the same (a product by the constant 0 is 0 for every finite operand), so
+    the derivatives agree with the unforwarded program within rounding.
+    Returns the number of equations forwarded.
+    """
+    assign = {eq.owner: eq for eq in eqs if eq.kind == "assign"}
+    users: dict = {}
+    for eq in eqs:
+        for a in eq.expr.free_symbols:
+            if a in assign and a is not eq.owner:
+                users.setdefault(a, []).append(eq)
+    work = [eq for eq in eqs if eq.kind == "assign" and _forwardable(eq) is not None]
+    done = set()
+    while work:
+        src = work.pop()
+        if src.owner in done:
+            continue
+        val = _forwardable(src)
+        if val is None:
+            continue
+        done.add(src.owner)
+        rule = {src.owner: val}
+        for eq in users.pop(src.owner, ()):
+            if src.owner not in eq.expr.free_symbols:
+                continue
+            eq.expr = eq.expr.xreplace(rule)
+            if val.is_Symbol and val in assign and val is not eq.owner:
+                users.setdefault(val, []).append(eq)
+            if eq.kind == "assign" and eq.owner not in done and _forwardable(eq) is not None:
+                work.append(eq)
+    return len(done)
+
+
 def sort_equations(eqs: list[Equation], known: set) -> list:
     """Sort equations causally; strongly connected parts become torn :class:`Block` s."""
     owners = {eq.owner: eq for eq in eqs}
