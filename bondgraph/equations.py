@@ -1314,60 +1314,57 @@ def _unvec(v: list) -> Any:
 _NOT_FORWARDED = (sp.nan, sp.oo, -sp.oo, sp.zoo)
 
 
-def _forwardable(eq: Equation):
-    """The value of a copy ``v = w`` or a constant ``v = 2.5``, else None."""
+def _constant(eq: Equation):
+    """The value of a numeric constant ``v = 2.5`` (an assignment), else None."""
     e = eq.expr
-    if e.is_Symbol:
-        return e if e != eq.owner else None
-    if e.is_Number and e not in _NOT_FORWARDED:
+    if eq.kind == "assign" and e.is_Number and e not in _NOT_FORWARDED:
         return e
     return None
 
 
 def forward_copies(eqs: list[Equation]) -> int:
-    """Replace every use of a copy ``v = w`` or a numeric constant ``v = c`` by ``w`` or ``c``, in place.
+    """Replace every use of a numeric constant ``v = c`` by ``c``, in place; the count of constants.
 
-    Junctions and transformers with a unit ratio make many bond variables
-    copies of one another, and fixed sources and constant matrix entries
-    make numeric ones (``v = 0.0``).  Used as symbols, they cost at every
-    evaluation what the arithmetic of the constant would not: a product by a
-    variable that holds 0 (which C compilers may not fold: ``0.0 * x`` is
-    ``-0.0`` or NaN for some ``x``), a copy in every tangent direction of an
-    algebraic loop (in memory, for the split functions' ``G``), and an edge
-    of the equation graph that makes loops look larger than they are.
+    Fixed sources (``Se``/``Sf`` of zero, a base at rest), constant matrix
+    entries (the zero of an MDH rotation, ``cos(alpha)``) and the bond
+    variables they set are numeric constants.  Used as symbols they cost at
+    every evaluation what the constant would not: a product by a variable
+    that holds 0, which a C compiler may not fold (``0.0 * x`` is ``-0.0``
+    or NaN for some ``x``), the sum with it, and their tangents in every
+    direction of an algebraic loop.  Substituted, sympy folds ``0 * x`` and
+    ``x + 0`` away (docs/benchmarks.md, "Operation count of the RHS").
 
-    Each such equation stays (its variable is still computed, for outputs,
-    ``variables()`` and tests); only the expressions that use it read the
-    value instead, and sympy folds ``0 * x`` and ``x + 0`` away.  A consumer
-    that becomes a copy or a constant is forwarded in turn.  The values are
-    the same (a product by the constant 0 is 0 for every finite operand), so
+    Each constant's equation stays (its variable is still computed, for
+    outputs and ``variables()``); only the expressions that use it read the
+    number instead.  A consumer that becomes a number is forwarded in turn.
+    Removing a use only removes an edge into the equation graph, so the
+    strongly connected parts and their tears can only shrink.  The values
+    are the same (``0 * x = 0`` and ``x + 0 = x`` for every finite ``x``), so
     the derivatives agree with the unforwarded program within rounding.
-    Returns the number of equations forwarded.
+
+    Copies ``v = w`` are not forwarded: that changes the in/out degrees the
+    tearing heuristic ranks by, and the 18-DOF robot's loop went from 18 to
+    51 tears with them.
     """
-    assign = {eq.owner: eq for eq in eqs if eq.kind == "assign"}
     users: dict = {}
+    work = []
     for eq in eqs:
         for a in eq.expr.free_symbols:
-            if a in assign and a is not eq.owner:
-                users.setdefault(a, []).append(eq)
-    work = [eq for eq in eqs if eq.kind == "assign" and _forwardable(eq) is not None]
+            users.setdefault(a, []).append(eq)
+        if _constant(eq) is not None:
+            work.append(eq)
     done = set()
     while work:
         src = work.pop()
         if src.owner in done:
             continue
-        val = _forwardable(src)
-        if val is None:
-            continue
         done.add(src.owner)
-        rule = {src.owner: val}
+        rule = {src.owner: src.expr}
         for eq in users.pop(src.owner, ()):
-            if src.owner not in eq.expr.free_symbols:
+            if eq is src:
                 continue
             eq.expr = eq.expr.xreplace(rule)
-            if val.is_Symbol and val in assign and val is not eq.owner:
-                users.setdefault(val, []).append(eq)
-            if eq.kind == "assign" and eq.owner not in done and _forwardable(eq) is not None:
+            if eq.owner not in done and _constant(eq) is not None:
                 work.append(eq)
     return len(done)
 
