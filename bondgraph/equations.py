@@ -1176,7 +1176,7 @@ class _Builder:
                 self.add(sp.Symbol(f"out:{n}", real=True), ex, "assign", f"output {o.name}")
                 outputs.append((n, ex, o.unit))
         inputs_by_sym = {i.symbol: i.name for i in m.inputs.values()}
-        forward_copies(self.eqs)
+        forward_constants(self.eqs)
         try:
             program = sort_equations(self.eqs, self.known_symbols())
         except EquationError as err:
@@ -1310,7 +1310,7 @@ def _unvec(v: list) -> Any:
 
 
 # ================================================================ sorting
-#: Numbers that :func:`forward_copies` never substitutes (sympy would fold them into other infinities)
+#: Numbers that :func:`forward_constants` never substitutes (sympy would fold them into other infinities)
 _NOT_FORWARDED = (sp.nan, sp.oo, -sp.oo, sp.zoo)
 
 
@@ -1322,7 +1322,7 @@ def _constant(eq: Equation):
     return None
 
 
-def forward_copies(eqs: list[Equation]) -> int:
+def forward_constants(eqs: list[Equation]) -> int:
     """Replace every use of a numeric constant ``v = c`` by ``c``, in place; the count of constants.
 
     Fixed sources (``Se``/``Sf`` of zero, a base at rest), constant matrix

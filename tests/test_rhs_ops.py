@@ -1,6 +1,6 @@
 """Operation count of the right-hand side: numeric constants forwarded into their users.
 
-``bondgraph.equations.forward_copies`` substitutes every numeric constant
+``bondgraph.equations.forward_constants`` substitutes every numeric constant
 ``v = c`` of the equations into the expressions that use ``v`` (so that sympy
 folds ``0 * x`` and ``x + 0``; docs/benchmarks.md, "Operation count of the
 RHS (issue 9)").  The oracles here are independent of that pass:
@@ -21,7 +21,7 @@ import sympy as sp
 import bondgraph.equations as eqmod
 from bondgraph.causality import assign_causality
 from bondgraph.codegen.c import generate_c
-from bondgraph.equations import Assign, Block, Equation, derive_equations, forward_copies
+from bondgraph.equations import Assign, Block, Equation, derive_equations, forward_constants
 from bondgraph.mechanics import add_serial_chain
 from bondgraph.model import Model
 from bondgraph.reference import LagrangeModel, random_chain
@@ -37,7 +37,7 @@ def _chain(n: int, seed: int) -> tuple[Model, dict]:
 
 def _unforwarded(monkeypatch, model: Model):
     with monkeypatch.context() as mp:
-        mp.setattr(eqmod, "forward_copies", lambda eqs: 0)
+        mp.setattr(eqmod, "forward_constants", lambda eqs: 0)
         return derive_equations(assign_causality(model))
 
 
@@ -66,7 +66,7 @@ def _constants(system) -> set:
 
 
 # ------------------------------------------------------------ the pass itself
-def test_forward_copies_matches_sympy_substitution():
+def test_forward_constants_matches_sympy_substitution():
     """Hand-made equations: the forwarded expressions equal the originals at random points (sympy)."""
     x, y, z = sp.symbols("x y z", real=True)
     a, b, c, d, e, r = sp.symbols("a b c d e r", real=True)
@@ -79,7 +79,7 @@ def test_forward_copies_matches_sympy_substitution():
         Equation(r, x - a * y - b, "residual"),      # a residual: its owner is never forwarded
     ]
     eqs = [Equation(q.owner, q.expr, q.kind) for q in original]
-    assert forward_copies(eqs) == 2  # a and b
+    assert forward_constants(eqs) == 2  # a and b
     got = {q.owner: q for q in eqs}
     assert got[b].expr == sp.Float(1.5)
     assert a not in got[c].expr.free_symbols and b not in got[c].expr.free_symbols
@@ -100,7 +100,7 @@ def test_forward_copies_matches_sympy_substitution():
 def test_no_expression_reads_a_constant_variable():
     """After derivation, no evaluated expression uses a variable whose value is a number.
 
-    On the code before forward_copies the base's zero velocity sources and the
+    On the code before forward_constants the base's zero velocity sources and the
     zero entries of the MDH rotations were read as variables (products by 0).
     """
     m, _ = _chain(2, 3)
