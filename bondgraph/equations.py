@@ -22,7 +22,10 @@ variables (every linear loop and every mass-matrix system ``M(x) der(x) = f``)
 one Newton step from zero is the exact solution.
 
 The program grows linearly with the model: equations are never expanded into
-one expression, only small local derivatives are taken.
+one expression, only small local derivatives are taken.  Before sorting,
+numeric constants (``v = 0.0`` of a fixed source, a zero rotation entry) are
+substituted into the expressions that use them (:func:`forward_constants`),
+so that no step multiplies by or adds a variable that holds a number.
 """
 from __future__ import annotations
 
