@@ -22,7 +22,10 @@ variables (every linear loop and every mass-matrix system ``M(x) der(x) = f``)
 one Newton step from zero is the exact solution.
 
 The program grows linearly with the model: equations are never expanded into
-one expression, only small local derivatives are taken.
+one expression, only small local derivatives are taken.  Before sorting,
+numeric constants (``v = 0.0`` of a fixed source, a zero rotation entry) are
+substituted into the expressions that use them (:func:`forward_constants`),
+so that no step multiplies by or adds a variable that holds a number.
 """
 from __future__ import annotations
 
@@ -1176,6 +1179,7 @@ class _Builder:
                 self.add(sp.Symbol(f"out:{n}", real=True), ex, "assign", f"output {o.name}")
                 outputs.append((n, ex, o.unit))
         inputs_by_sym = {i.symbol: i.name for i in m.inputs.values()}
+        forward_constants(self.eqs)
         try:
             program = sort_equations(self.eqs, self.known_symbols())
         except EquationError as err:
@@ -1309,6 +1313,65 @@ def _unvec(v: list) -> Any:
 
 
 # ================================================================ sorting
+#: Numbers that :func:`forward_constants` never substitutes (sympy would fold them into other infinities)
+_NOT_FORWARDED = (sp.nan, sp.oo, -sp.oo, sp.zoo)
+
+
+def _constant(eq: Equation):
+    """The value of a numeric constant ``v = 2.5`` (an assignment), else None."""
+    e = eq.expr
+    if eq.kind == "assign" and e.is_Number and e not in _NOT_FORWARDED:
+        return e
+    return None
+
+
+def forward_constants(eqs: list[Equation]) -> int:
+    """Replace every use of a numeric constant ``v = c`` by ``c``, in place; the count of constants.
+
+    Fixed sources (``Se``/``Sf`` of zero, a base at rest), constant matrix
+    entries (the zero of an MDH rotation, ``cos(alpha)``) and the bond
+    variables they set are numeric constants.  Used as symbols they cost at
+    every evaluation what the constant would not: a product by a variable
+    that holds 0, which a C compiler may not fold (``0.0 * x`` is ``-0.0``
+    or NaN for some ``x``), the sum with it, and their tangents in every
+    direction of an algebraic loop.  Substituted, sympy folds ``0 * x`` and
+    ``x + 0`` away (docs/benchmarks.md, "Operation count of the RHS").
+
+    Each constant's equation stays (its variable is still computed, for
+    outputs and ``variables()``); only the expressions that use it read the
+    number instead.  A consumer that becomes a number is forwarded in turn.
+    Removing a use only removes an edge into the equation graph, so the
+    strongly connected parts and their tears can only shrink.  The values
+    are the same (``0 * x = 0`` and ``x + 0 = x`` for every finite ``x``), so
+    the derivatives agree with the unforwarded program within rounding.
+
+    Copies ``v = w`` are not forwarded: that changes the in/out degrees the
+    tearing heuristic ranks by, and the 18-DOF robot's loop went from 18 to
+    51 tears with them.
+    """
+    users: dict = {}
+    work = []
+    for eq in eqs:
+        for a in eq.expr.free_symbols:
+            users.setdefault(a, []).append(eq)
+        if _constant(eq) is not None:
+            work.append(eq)
+    done = set()
+    while work:
+        src = work.pop()
+        if src.owner in done:
+            continue
+        done.add(src.owner)
+        rule = {src.owner: src.expr}
+        for eq in users.pop(src.owner, ()):
+            if eq is src:
+                continue
+            eq.expr = eq.expr.xreplace(rule)
+            if eq.owner not in done and _constant(eq) is not None:
+                work.append(eq)
+    return len(done)
+
+
 def sort_equations(eqs: list[Equation], known: set) -> list:
     """Sort equations causally; strongly connected parts become torn :class:`Block` s."""
     owners = {eq.owner: eq for eq in eqs}
