@@ -954,3 +954,44 @@ def test_reset_debug_logging_and_interface_checks(osc_fmu, workdir, tmp_path):
         slave.instantiate(callbacks=cb)
     assert any("does not support Co-Simulation" in text for _, _, text in messages)
     slave.freeLibrary()
+
+
+# ---------------------------------------------------------------------------
+# per-step cost: communication points computed as k*dt (issue 9)
+# ---------------------------------------------------------------------------
+
+def _stepped(fmu, md, times, dt, *, start_values):
+    """Position after each fmi2DoStep(t0, dt), t0 in times, and the internal steps taken."""
+    initialized(fmu)
+    fmu.setInteger([vr_of(md, "_solver")], [start_values.pop("_solver")])
+    fmu.setReal([vr_of(md, n) for n in start_values], list(start_values.values()))
+    pos, out = vr_of(md, "position"), []
+    for t0 in times:
+        fmu.doStep(float(t0), dt)  # raises on an error
+        out.append(fmu.getReal([pos])[0])
+    return np.array(out), fmu.getInteger([vr_of(md, "_n_steps")])[0]
+
+
+@pytest.mark.parametrize("solver", [0, 2])
+def test_rounded_communication_points_keep_stepping_past(osc_fmu, tmp_path, solver):
+    """An importer loop ``doStep(k*dt, dt)``: k*dt differs from the FMU time (k-1)*dt + dt by a rounding
+    error at many k.  That is the same communication point: the FMU goes on stepping past the points
+    (as with points that add up exactly) instead of restarting its step at each one.  Before the fix
+    the k*dt loop took one or more internal steps per point.  Reference: the analytic oscillator."""
+    dt, n = 1e-3, 3000
+    naive = dt * np.arange(n)                                         # t0 = k*dt
+    summed = np.concatenate([[0.0], np.cumsum(np.full(n - 1, dt))])   # t0 = t0' + dt, as the FMU adds
+    assert np.count_nonzero(naive != summed) > n // 10   # the loop does round differently
+    sv = {"_solver": solver, "_rtol": 1e-9, "_atol": 1e-12}
+    runs = []
+    for times in (naive, summed):
+        fmu, _, md = open_fmu(osc_fmu, tmp_path)
+        runs.append(_stepped(fmu, md, times, dt, start_values=dict(sv)))
+        fmu.terminate()
+        fmu.freeInstance()
+    (x_naive, steps_naive), (x_summed, steps_summed) = runs
+    exact, _ = oscillator_exact(naive + dt)
+    assert steps_summed < n // 3
+    assert steps_naive <= steps_summed + 2                  # seen: equal; before the fix >= n
+    assert np.max(np.abs(x_naive - exact)) < 100 * 1e-9     # seen: as for the summed points
+    assert np.max(np.abs(x_naive - x_summed)) < 1e-12       # the same integration, up to rounding of t

@@ -48,6 +48,10 @@ enum {
 };
 #define M_ANY 0xff
 
+/* a currentCommunicationPoint within this relative distance of the FMU time
+ * is the FMU time (the rounding of an importer's k*dt; see fmi2DoStep) */
+#define BG_FMU_SAME_TIME 1e-12
+
 enum { LOG_ERROR = 1, LOG_WARNING = 2, LOG_CALLS = 4 };
 static const char *const log_category_names[] = {"logStatusError", "logStatusWarning",
                                                  "logCalls"};
@@ -1197,8 +1201,20 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint,
                   c->stop_time);
         return fmi2Error;
     }
-    if (c->t != t0) c->ode.f0_valid = c->ode.cont_valid = 0;  /* they were for c->t */
-    c->t = t0;
+    /* An importer that computes its communication points as k*dt (not by
+     * adding up the steps) passes a t0 that differs from the FMU time t0' +
+     * h' by a rounding error: that is the same point, and the step starts
+     * from the FMU time, keeping what was carried over (the continuation
+     * past the last point and f at its end).  Any other difference drops
+     * them: they were for c->t. */
+    double ts = t0;
+    if (c->t != t0) {
+        if (fabs(t0 - c->t) <= BG_FMU_SAME_TIME * fmax(fabs(t0), fabs(c->t)) && t0 + h > c->t)
+            ts = c->t;
+        else
+            c->ode.f0_valid = c->ode.cont_valid = 0;
+    }
+    c->t = ts;
     if (h == 0.0) {
         c->last_step_status = fmi2OK;
         return fmi2OK;
@@ -1216,9 +1232,9 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint,
     s->overshoot = c->solver != BG_ODE_RODAS4 && (s->cont_valid || c->n_steps == 0);
     s->t_end = c->stop_defined ? c->stop_time : HUGE_VAL;
     long accepted_before = s->n_accepted;
-    int rc = c->solver == BG_ODE_RODAS4 ? bg_ode_rodas4(s, ode_rhs, ode_jac, c, t0, t1, c->xs)
-           : c->solver == BG_ODE_DOP853 ? bg_ode_dop853(s, ode_rhs, c, t0, t1, c->xs)
-                                        : bg_ode_dopri5(s, ode_rhs, c, t0, t1, c->xs);
+    int rc = c->solver == BG_ODE_RODAS4 ? bg_ode_rodas4(s, ode_rhs, ode_jac, c, ts, t1, c->xs)
+           : c->solver == BG_ODE_DOP853 ? bg_ode_dop853(s, ode_rhs, c, ts, t1, c->xs)
+                                        : bg_ode_dopri5(s, ode_rhs, c, ts, t1, c->xs);
     c->n_steps += s->n_accepted - accepted_before;
     if (rc != BG_ODE_OK) {
         const char *detail = (rc == BG_ODE_MODEL_ERROR) ? model_error_text(s->model_status) : "";
