@@ -2,7 +2,8 @@
 
 Run:  python tests/benchmarks/bench_fmu.py [--repeat N]
       python tests/benchmarks/bench_fmu.py --robots [--only NAME ...] [--fmu-dir DIR] [--stop S]
-             [--cases zero sine free held] [--settings dopri5 dop853 ...] [--me]
+             [--cases zero sine free held ctl pd] [--settings dopri5 dop853 ...] [--me]
+             [--rate HZ] [--wn RAD_S]
 
 * Export time of the DC motor and the finger: ``export_fmu`` from an
   equation system to the ``.fmu`` (description, C generation, gcc -O2,
@@ -35,6 +36,26 @@ tolerance, DOP853 at ``_rtol`` 1e-6).  Input sets (``--cases``):
 * ``held``: the joint torques that hold the robot at rest in its initial pose
   (solved from the FMU's own derivatives: der(v) is affine in tau) plus
   0.01 N m each, wheel torques 0.5 N m.
+
+Under joint control (issue 9; thesis 3.1.5.2 and ch. 4, where the robot's
+joints are driven to a goal pose by feedback of q and w):
+
+* ``ctl``: the FMU's default inputs, for a robot whose model closes the loop
+  itself: ``robots/mobile_manipulator_pd.bg`` (``--only
+  mobile_manipulator_pd``; the same as ``zero`` there).  Checked against the C
+  backend's ``simulate`` of the same model (DOP853, rtol 1e-10): the largest
+  difference of the joint angles over the run, and the distance of the final
+  pose from q_goal.
+* ``pd``: the same PD law run by the importer on the torque-driven robot (any
+  of them): an ``FMU2Slave`` loop at ``--rate`` Hz (default 1000) that reads
+  q, w (and the wheel angles and rates) after each ``fmi2DoStep``, computes
+  ``tau = Kp (q_goal s(t) - q) - Kd w + s(t) G(q_goal)`` (wheels: held at 0)
+  and sets it before the next step (a sampled controller: the torques are
+  held over each step).  Gains as in ``mobile_manipulator_pd.bg``: ``Kp = J
+  wn^2``, ``Kd = 2 J wn`` (``--wn``, default 20 rad/s), J = diag(S^T M S) at
+  q_goal and G from ``bondgraph.reference.mobile`` (hands and head too for the
+  56-DOF robot); s is the quintic blend over 1.5 s.  Checked: the distance of
+  the final pose from q_goal.
 
 Real-time factor = simulated seconds / seconds of the run (instantiation,
 FMPy's loop, termination; the FMU is extracted once before), in wall-clock
@@ -94,7 +115,118 @@ def best(fn, repeat: int) -> tuple[float, object]:
     return min(times), out
 
 
-ROBOTS = (("upper_body", 16), ("mobile_manipulator", 18), ("assistant", 56))
+ROBOTS = (("upper_body", 16), ("mobile_manipulator", 18), ("mobile_manipulator_pd", 18), ("assistant", 56))
+
+#: the goal pose of the controlled runs (rows of R.upper_body; CHOSEN, as in robots/mobile_manipulator_pd.bg)
+Q_GOAL_BODY = (0.3, 0.2, 0.5, -0.4, 0.3, 0.8, 0.2, 0.4, 0.1, -0.5, -0.4, -0.3, 0.8, -0.2, 0.4, -0.1)
+T_MOVE = 1.5
+
+
+def q_goal_of(name: str) -> float:
+    """Goal angle of joint ``name`` (``w1``, ``rh_i2``, ``n1`` ...): fingers flexed 0.3 rad at joints 2-4,
+    the head turned a little (CHOSEN)."""
+    body = "w1 w2 r1 r2 r3 r4 r5 r6 r7 l1 l2 l3 l4 l5 l6 l7".split()
+    if name in body:
+        return Q_GOAL_BODY[body.index(name)]
+    if name[:3] in ("rh_", "lh_"):
+        return 0.0 if name.endswith("1") else 0.3
+    return {"n1": 0.2, "n2": 0.1, "er1": 0.1, "er2": 0.05, "el1": 0.1, "el2": 0.05}[name]
+
+
+def blend(t: float) -> float:
+    """The quintic 0 -> 1 over T_MOVE (zero rate and acceleration at both ends)."""
+    s = min(t / T_MOVE, 1.0)
+    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
+def pd_gains(names: list[str], wn: float):
+    """(q_goal, Kp, Kd, G(q_goal), (Kp, Kd) of the wheels) for the joints ``names`` from the Lagrange reference."""
+    from bondgraph.reference.mobile import MobileManipulator
+
+    big = any(n[:3] in ("rh_", "lh_", "n1") for n in names)
+    ref = MobileManipulator.from_robot(hands=big, head=big)
+    missing = set(names) - set(ref.body_names)
+    if missing:
+        raise SystemExit(f"no reference coordinates for {sorted(missing)}")
+    goal = np.array([q_goal_of(n) for n in ref.body_names])
+    q = np.zeros(ref.n_coordinates)
+    q[ref.n_coordinates - len(goal):] = goal
+    m = np.diag(ref.reduced_mass_matrix(q))
+    g = ref.gravity(q)[ref.n_coordinates - len(goal):]
+    idx = [ref.body_names.index(n) for n in names]
+    j = m[2:][idx]
+    return goal[idx], j * wn ** 2, 2.0 * j * wn, g[idx], (m[0] * wn ** 2, 2.0 * m[0] * wn)
+
+
+def run_pd_loop(unzip: str, md, stop: float, rate: float, wn: float, start_values: dict):
+    """(wall s, CPU s, statistics, times, q history, q_goal) of the importer-side PD loop at ``rate`` Hz."""
+    from fmpy.fmi2 import FMU2Slave
+
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    joints = [n[2:] for n in vr if n.startswith("q_") and "tau_" + n[2:] in vr]
+    goal, kp, kd, g, (kpw, kdw) = pd_gains(joints, wn)
+    q_vr = [vr["q_" + n] for n in joints]
+    w_vr = [vr["w_" + n] for n in joints]
+    wheel_vr = [vr[n] for n in ("theta_r", "theta_l", "omega_r", "omega_l")]
+    read = q_vr + w_vr + wheel_vr
+    tau_vr = [vr["tau_" + n] for n in joints] + [vr["tau_wheel_r"], vr["tau_wheel_l"]]
+    nj = len(joints)
+    messages: list[str] = []
+
+    def logger(_env, _name, _status, _category, message):
+        messages.append(message.decode() if isinstance(message, bytes) else str(message))
+
+    from fmpy.fmi2 import fmi2CallbackFunctions, fmi2CallbackLoggerTYPE
+    import fmpy
+
+    dt = 1.0 / rate
+    n = int(round(stop * rate))
+    qs = np.empty((n + 1, nj))
+    w0, c0 = time.perf_counter(), time.process_time()
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=unzip, modelIdentifier=md.coSimulation.modelIdentifier,
+                    instanceName="pd")
+    cb = fmi2CallbackFunctions()
+    cb.logger = fmi2CallbackLoggerTYPE(logger)
+    cb.allocateMemory = fmpy.fmi2.fmi2CallbackAllocateMemoryTYPE(fmpy.calloc)
+    cb.freeMemory = fmpy.fmi2.fmi2CallbackFreeMemoryTYPE(fmpy.free)
+    fmu.instantiate(callbacks=cb)
+    tol = float(md.defaultExperiment.tolerance) if md.defaultExperiment and md.defaultExperiment.tolerance else None
+    fmu.setupExperiment(tolerance=tol, startTime=0.0, stopTime=stop)
+    fmu.enterInitializationMode()
+    for k, v in start_values.items():
+        (fmu.setInteger if k == "_solver" else fmu.setReal)([vr[k]], [v])
+    fmu.exitInitializationMode()
+    t = 0.0
+    for k in range(n):
+        y = np.array(fmu.getReal(read))
+        qs[k] = y[:nj]
+        s = blend(t)
+        tau = kp * (goal * s - y[:nj]) - kd * y[nj:2 * nj] + s * g
+        tw = -kpw * y[2 * nj:2 * nj + 2] - kdw * y[2 * nj + 2:]
+        fmu.setReal(tau_vr, list(tau) + list(tw))
+        fmu.doStep(t, dt)
+        t = (k + 1) * dt
+    qs[n] = fmu.getReal(q_vr)
+    fmu.setDebugLogging(True, ["logCalls"])
+    fmu.terminate()
+    fmu.freeInstance()
+    wall, cpu = time.perf_counter() - w0, time.process_time() - c0
+    stats = next((m.split(": ", 1)[1] for m in reversed(messages) if "accepted steps" in m), "")
+    return wall, cpu, stats, np.arange(n + 1) * dt, qs, goal
+
+
+def check_ctl(res, stop: float) -> str:
+    """The in-model controller's run against the C backend (DOP853, rtol 1e-10) and q_goal."""
+    from bondgraph.lang import load_model
+    from bondgraph.simulate import SolverOptions, simulate
+
+    system = compile_model(load_model(REPO / "robots" / "mobile_manipulator_pd.bg"))
+    ref = simulate(system, stop, times=list(res["time"]), backend="c",
+                   options=SolverOptions(method="DOP853", rtol=1e-10, atol=1e-12))
+    names = [n for n in res.dtype.names if n.startswith("q_")]
+    diff = max(float(np.max(np.abs(res[n] - ref[n]))) for n in names)
+    goal = max(abs(float(res[n][-1]) - q_goal_of(n[2:])) for n in names)
+    return f"max |q_FMU - q_C| {diff:.1e} rad; final max |q - q_goal| {goal:.1e} rad"
 
 
 def holding_torques(path: str, names: list[str]) -> dict[str, float]:
@@ -227,12 +359,23 @@ def main_robots(args) -> None:
             names = [v.name for v in md.modelVariables if v.causality == "input"]
             nx = len(md.derivatives)
             for case in args.cases:
-                table = robot_inputs(path, names, case, args.stop)
                 runs = [(SETTINGS[k][0], "CoSimulation", args.stop, SETTINGS[k][1]) for k in args.settings]
+                if case == "pd":
+                    for label, _fmi_type, stop, sv in runs:
+                        wall, cpu, stats, _t, qs, goal = run_pd_loop(unzip, md, stop, args.rate, args.wn, dict(sv))
+                        check = f"final max |q - q_goal| {np.max(np.abs(qs[-1] - goal)):.1e} rad"
+                        rows.append((name, dof, nx, build, f"pd {args.rate:g} Hz", label, stop / wall, stop / cpu,
+                                     f"{stats}; {check}"))
+                        print(rows[-1], flush=True)
+                        build = ""
+                    continue
+                table = None if case == "ctl" else robot_inputs(path, names, case, args.stop)
                 if args.me:
                     runs.append(("ME (CVode, default tol)", "ModelExchange", args.me_stop, None))
                 for label, fmi_type, stop, sv in runs:
-                    wall, cpu, stats, _res = run_robot(unzip, md, table, fmi_type, stop, sv)
+                    wall, cpu, stats, res = run_robot(unzip, md, table, fmi_type, stop, sv)
+                    if case == "ctl" and name == "mobile_manipulator_pd" and fmi_type == "CoSimulation":
+                        stats = f"{stats}; {check_ctl(res, stop)}"
                     rows.append((name, dof, nx, build, case, label, stop / wall, stop / cpu, stats))
                     print(rows[-1], flush=True)
                     build = ""
@@ -249,10 +392,14 @@ def main() -> None:
     ap.add_argument("--robots", action="store_true", help="the robots of issue 9 instead")
     ap.add_argument("--only", nargs="*", default=["mobile_manipulator", "assistant"],
                     help="with --robots: these robots only (default: the 18- and 56-DOF robots; "
-                         "upper_body too)")
+                         "upper_body and mobile_manipulator_pd too)")
     ap.add_argument("--fmu-dir", help="with --robots: use <dir>/<robot>.fmu, do not build")
     ap.add_argument("--cases", nargs="*", default=["zero", "sine"],
-                    help="with --robots: input sets (zero sine free held)")
+                    choices=["zero", "sine", "free", "held", "ctl", "pd"],
+                    help="with --robots: input sets (zero sine free held; ctl: the model's own controller; "
+                         "pd: the importer's PD loop)")
+    ap.add_argument("--rate", type=float, default=1000.0, help="with --cases pd: controller rate [Hz] (1000)")
+    ap.add_argument("--wn", type=float, default=20.0, help="with --cases pd: closed-loop frequency [rad/s] (20)")
     ap.add_argument("--settings", nargs="*", default=["dopri5", "dop853", "dop853-1e-6"],
                     choices=sorted(SETTINGS), help="with --robots: Co-Simulation solver settings")
     ap.add_argument("--stop", type=float, default=10.0, help="with --robots: CS run [s] (10)")
