@@ -54,8 +54,13 @@ joints are driven to a goal pose by feedback of q and w):
   held over each step).  Gains as in ``mobile_manipulator_pd.bg``: ``Kp = J
   wn^2``, ``Kd = 2 J wn`` (``--wn``, default 20 rad/s), J = diag(S^T M S) at
   q_goal and G from ``bondgraph.reference.mobile`` (hands and head too for the
-  56-DOF robot); s is the quintic blend over 1.5 s.  Checked: the distance of
-  the final pose from q_goal.
+  56-DOF robot); s is the quintic blend over 1.5 s.  Where gravity destabilises
+  a joint at q_goal (dG_j/dq_j < 0), Kp_j gets 2 |dG_j/dq_j| more: without it
+  the 56-DOF robot's left fingertips (J wn^2 = 6e-4 N m/rad, dG/dq = -6e-4)
+  make the continuous loop unstable (eigenvalue +1.1 s^-1); with it the
+  linearised loop at q_goal sampled at 1 kHz has spectral radius 0.994 (at
+  250 Hz 6.7: unstable; the 18-DOF robot: 0.993 at 1 kHz, 0.972 at 250 Hz,
+  unstable at 100 Hz).  Checked: the distance of the final pose from q_goal.
 
 Real-time factor = simulated seconds / seconds of the run (instantiation,
 FMPy's loop, termination; the FMU is extracted once before), in wall-clock
@@ -152,10 +157,19 @@ def pd_gains(names: list[str], wn: float):
     q = np.zeros(ref.n_coordinates)
     q[ref.n_coordinates - len(goal):] = goal
     m = np.diag(ref.reduced_mass_matrix(q))
-    g = ref.gravity(q)[ref.n_coordinates - len(goal):]
+    off = ref.n_coordinates - len(goal)
+    g = ref.gravity(q)[off:]
+    # dG_j/dq_j: where gravity pulls a joint away from the goal (a negative stiffness: the 56-DOF robot's
+    # left fingertips, whose J wn^2 it cancels), Kp gets twice that on top, else the loop is unstable
+    kg = np.empty(len(goal))
+    for k in range(len(goal)):
+        dq = np.zeros(ref.n_coordinates)
+        dq[off + k] = 1e-6
+        kg[k] = (ref.gravity(q + dq)[off + k] - ref.gravity(q - dq)[off + k]) / 2e-6
     idx = [ref.body_names.index(n) for n in names]
     j = m[2:][idx]
-    return goal[idx], j * wn ** 2, 2.0 * j * wn, g[idx], (m[0] * wn ** 2, 2.0 * m[0] * wn)
+    kp = j * wn ** 2 + 2.0 * np.maximum(0.0, -kg[idx])
+    return goal[idx], kp, 2.0 * j * wn, g[idx], (m[0] * wn ** 2, 2.0 * m[0] * wn)
 
 
 def run_pd_loop(unzip: str, md, stop: float, rate: float, wn: float, start_values: dict):
