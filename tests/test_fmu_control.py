@@ -20,8 +20,8 @@ bond graph.
   |dG| / Kp <= 5e-6 * 6.2 N m / 0.47 N m/rad = 6.6e-5 rad.  Seen: 3.7e-7 rad.
 * Its FMU in Co-Simulation (FMPy, default settings: DOP853 at the
   DefaultExperiment tolerance 1e-8) agrees with that run to 1e-6 rad over the
-  4 s (about 100 rtol times the largest angle, 0.8 rad).  Seen: see
-  docs/benchmarks.md, "FMU real time under control".
+  4 s (about 100 rtol times the largest angle, 0.8 rad).  Seen: 4.4e-10 rad
+  (outputs every 10 ms).
 
 The FMU build and the C build cost some 30 s of CPU: slow.
 """
@@ -86,6 +86,7 @@ def test_joints_reach_and_hold_the_goal_pose(reference_run):
     _, res = reference_run
     _, goal, _ = _reference()
     final = np.array([res[f"q_{j}"][-1] for j in JOINTS])
+    print(f"mobile_manipulator_pd: final |q - q_goal| {np.max(np.abs(final - goal)):.2e} rad")
     assert np.max(np.abs(final - goal)) < POSE_TOL
     assert max(abs(res[f"w_{j}"][-1]) for j in JOINTS) < RATE_TOL
     # it moved: half way through the blend every joint is between its start and its goal
@@ -117,4 +118,5 @@ def test_fmu_co_simulation_agrees_with_simulate(reference_run, tmp_path):
     assert len(res["time"]) == len(ref.time)
     np.testing.assert_allclose(res["time"], ref.time, atol=1e-12)
     err = max(float(np.max(np.abs(res[n] - ref[n]))) for n in outs)
+    print(f"mobile_manipulator_pd: FMU (CS, DOP853, rtol 1e-8) vs simulate(): {err:.2e} rad")
     assert err < FMU_AGREEMENT
