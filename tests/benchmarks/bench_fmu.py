@@ -41,8 +41,9 @@ Under joint control (issue 9; thesis 3.1.5.2 and ch. 4, where the robot's
 joints are driven to a goal pose by feedback of q and w):
 
 * ``ctl``: the FMU's default inputs, for a robot whose model closes the loop
-  itself: ``robots/mobile_manipulator_pd.bg`` (``--only
-  mobile_manipulator_pd``; the same as ``zero`` there).  Checked against the C
+  itself: ``robots/mobile_manipulator_pd.bg`` and ``robots/assistant_pd.bg``
+  (``--only mobile_manipulator_pd assistant_pd``; the same as ``zero``
+  there; ``--no-check`` skips the reference run).  Checked against the C
   backend's ``simulate`` of the same model (DOP853, rtol 1e-10): the largest
   difference of the joint angles over the run, and the distance of the final
   pose from q_goal.
@@ -120,7 +121,8 @@ def best(fn, repeat: int) -> tuple[float, object]:
     return min(times), out
 
 
-ROBOTS = (("upper_body", 16), ("mobile_manipulator", 18), ("mobile_manipulator_pd", 18), ("assistant", 56))
+ROBOTS = (("upper_body", 16), ("mobile_manipulator", 18), ("mobile_manipulator_pd", 18), ("assistant", 56),
+          ("assistant_pd", 56))
 
 #: the goal pose of the controlled runs (rows of R.upper_body; CHOSEN, as in robots/mobile_manipulator_pd.bg)
 Q_GOAL_BODY = (0.3, 0.2, 0.5, -0.4, 0.3, 0.8, 0.2, 0.4, 0.1, -0.5, -0.4, -0.3, 0.8, -0.2, 0.4, -0.1)
@@ -229,12 +231,12 @@ def run_pd_loop(unzip: str, md, stop: float, rate: float, wn: float, start_value
     return wall, cpu, stats, np.arange(n + 1) * dt, qs, goal
 
 
-def check_ctl(res, stop: float) -> str:
+def check_ctl(name: str, res, stop: float) -> str:
     """The in-model controller's run against the C backend (DOP853, rtol 1e-10) and q_goal."""
     from bondgraph.lang import load_model
     from bondgraph.simulate import SolverOptions, simulate
 
-    system = compile_model(load_model(REPO / "robots" / "mobile_manipulator_pd.bg"))
+    system = compile_model(load_model(REPO / "robots" / f"{name}.bg"))
     ref = simulate(system, stop, times=list(res["time"]), backend="c",
                    options=SolverOptions(method="DOP853", rtol=1e-10, atol=1e-12))
     names = [n for n in res.dtype.names if n.startswith("q_")]
@@ -388,8 +390,8 @@ def main_robots(args) -> None:
                     runs.append(("ME (CVode, default tol)", "ModelExchange", args.me_stop, None))
                 for label, fmi_type, stop, sv in runs:
                     wall, cpu, stats, res = run_robot(unzip, md, table, fmi_type, stop, sv)
-                    if case == "ctl" and name == "mobile_manipulator_pd" and fmi_type == "CoSimulation":
-                        stats = f"{stats}; {check_ctl(res, stop)}"
+                    if case == "ctl" and name.endswith("_pd") and fmi_type == "CoSimulation" and not args.no_check:
+                        stats = f"{stats}; {check_ctl(name, res, stop)}"
                     rows.append((name, dof, nx, build, case, label, stop / wall, stop / cpu, stats))
                     print(rows[-1], flush=True)
                     build = ""
@@ -412,6 +414,7 @@ def main() -> None:
                     choices=["zero", "sine", "free", "held", "ctl", "pd"],
                     help="with --robots: input sets (zero sine free held; ctl: the model's own controller; "
                          "pd: the importer's PD loop)")
+    ap.add_argument("--no-check", action="store_true", help="with --cases ctl: no C-backend reference run")
     ap.add_argument("--rate", type=float, default=1000.0, help="with --cases pd: controller rate [Hz] (1000)")
     ap.add_argument("--wn", type=float, default=20.0, help="with --cases pd: closed-loop frequency [rad/s] (20)")
     ap.add_argument("--settings", nargs="*", default=["dopri5", "dop853", "dop853-1e-6"],
