@@ -326,7 +326,8 @@ def test_check_bundled_examples(path):
 
 #: the other 50/56-DOF robots cost minutes each here (C build, draw of ~2000 elements);
 #: tests/test_robots.py simulates them, this test runs the CLI on assistant.bg for all of them
-_BIG_TWINS = {"mobile_manipulator_hands.bg", "mobile_manipulator_hands_motors.bg", "assistant_motors.bg"}
+_BIG_TWINS = {"mobile_manipulator_hands.bg", "mobile_manipulator_hands_motors.bg", "assistant_motors.bg",
+              "assistant_pd.bg"}
 
 
 def _robots():
