@@ -231,14 +231,20 @@ def run_pd_loop(unzip: str, md, stop: float, rate: float, wn: float, start_value
     return wall, cpu, stats, np.arange(n + 1) * dt, qs, goal
 
 
+_CTL_REFERENCE: dict = {}
+
+
 def check_ctl(name: str, res, stop: float) -> str:
     """The in-model controller's run against the C backend (DOP853, rtol 1e-10) and q_goal."""
     from bondgraph.lang import load_model
     from bondgraph.simulate import SolverOptions, simulate
 
-    system = compile_model(load_model(REPO / "robots" / f"{name}.bg"))
-    ref = simulate(system, stop, times=list(res["time"]), backend="c",
-                   options=SolverOptions(method="DOP853", rtol=1e-10, atol=1e-12))
+    key = (name, stop, len(res["time"]))
+    if key not in _CTL_REFERENCE:
+        system = compile_model(load_model(REPO / "robots" / f"{name}.bg"))
+        _CTL_REFERENCE[key] = simulate(system, stop, times=list(res["time"]), backend="c",
+                                       options=SolverOptions(method="DOP853", rtol=1e-10, atol=1e-12))
+    ref = _CTL_REFERENCE[key]
     names = [n for n in res.dtype.names if n.startswith("q_")]
     diff = max(float(np.max(np.abs(res[n] - ref[n]))) for n in names)
     goal = max(abs(float(res[n][-1]) - q_goal_of(n[2:])) for n in names)
