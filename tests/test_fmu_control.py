@@ -24,6 +24,10 @@ bond graph.
   (outputs every 10 ms).
 
 The FMU build and the C build cost some 30 s of CPU: slow.
+
+``robots/assistant_pd.bg`` (56 DOF, the same law on every joint through a
+second torque source on each drive port): its gains and feedforward are
+checked against the reference (cheap); its runs are in docs/benchmarks.md.
 """
 from __future__ import annotations
 
@@ -120,3 +124,31 @@ def test_fmu_co_simulation_agrees_with_simulate(reference_run, tmp_path):
     err = max(float(np.max(np.abs(res[n] - ref[n]))) for n in outs)
     print(f"mobile_manipulator_pd: FMU (CS, DOP853, rtol 1e-8) vs simulate(): {err:.2e} rad")
     assert err < FMU_AGREEMENT
+
+
+def test_assistant_pd_gains_are_those_its_comment_states():
+    """robots/assistant_pd.bg (56 DOF): Kp = J wn^2 + 2 max(0, -dG_j/dq_j), Kd = 2 J wn (wn = 20 rad/s),
+    tau_ff = G(q_goal), J = diag(S^T M S) at q_goal, from the Lagrange reference, to the file's 6 digits."""
+    from bondgraph.reference.mobile import MobileManipulator
+
+    path = REPO / "robots" / "assistant_pd.bg"
+    text = path.read_text(encoding="utf-8")
+
+    def vec(name):
+        m = re.search(rf"param {name} = \[([^\]]*)\]", text)
+        assert m, name
+        return np.array([float(v) for v in m.group(1).split(",")])
+
+    ref = MobileManipulator.from_robot(hands=True, head=True)
+    goal = vec("q_goal")
+    assert len(goal) == len(ref.body_names) == 54
+    off = ref.n_coordinates - len(goal)
+    q = np.zeros(ref.n_coordinates)
+    q[off:] = goal
+    j = np.diag(ref.reduced_mass_matrix(q))[2:]
+    kg = np.array([(ref.gravity(q + 1e-6 * e)[off + k] - ref.gravity(q - 1e-6 * e)[off + k]) / 2e-6
+                   for k, e in enumerate(np.eye(ref.n_coordinates)[off:])])
+    wn = 20.0
+    np.testing.assert_allclose(vec("Kp"), j * wn ** 2 + 2.0 * np.maximum(0.0, -kg), rtol=1e-5)
+    np.testing.assert_allclose(vec("Kd"), 2.0 * j * wn, rtol=1e-5)
+    np.testing.assert_allclose(vec("tau_ff"), ref.gravity(q)[off:], rtol=1e-5, atol=1e-9)
