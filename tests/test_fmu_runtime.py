@@ -995,3 +995,38 @@ def test_rounded_communication_points_keep_stepping_past(osc_fmu, tmp_path, solv
     assert steps_naive <= steps_summed + 2                  # seen: equal; before the fix >= n
     assert np.max(np.abs(x_naive - exact)) < 100 * 1e-9     # seen: as for the summed points
     assert np.max(np.abs(x_naive - x_summed)) < 1e-12       # the same integration, up to rounding of t
+
+
+def test_sampled_controller_costs_no_wasted_evaluation(osc_fmu, tmp_path):
+    """A controller in the importer: F = -kc * position, read after each fmi2DoStep and set before the
+    next (1 ms), so the input changes at every point and every step ends on it.  DOP853's evaluation
+    of f at the step's end (FSAL) would be for the old input: it is left to the next call, which
+    evaluates f with the new one.  Evaluations = 12 per accepted step + 11 per rejected one + 1 (the
+    first step's estimate) + 4 (the very first call steps past its point: 3 stages of dense output and
+    its FSAL evaluation); before the change one more per communication step.  Reference: the exact
+    solution with the force held over each step (oscillator_exact per interval), to 1e-8."""
+    import re
+
+    kc, dt, n = 5.0, 1e-3, 500
+    fmu, messages, md = open_fmu(osc_fmu, tmp_path)
+    initialized(fmu)
+    fmu.setInteger([vr_of(md, "_solver")], [2])
+    fmu.setReal([vr_of(md, "_rtol"), vr_of(md, "_atol")], [1e-10, 1e-12])
+    pos, force = vr_of(md, "position"), vr_of(md, "F")
+    q, v, err = 1.0, 0.0, 0.0
+    for k in range(n):
+        f = -kc * fmu.getReal([pos])[0]
+        fmu.setReal([force], [f])
+        fmu.doStep(k * dt, dt)
+        qe, ve = oscillator_exact(dt, q0=q, v0=v, force=-kc * q)
+        q, v = float(qe), float(ve)
+        err = max(err, abs(fmu.getReal([pos])[0] - q))
+    fmu.setDebugLogging(True, ["logCalls"])
+    fmu.terminate()
+    fmu.freeInstance()
+    stats = next(m for _, _, m in reversed(messages) if "accepted steps" in m)
+    acc, rej, evals = (int(x) for x in re.search(r"(\d+) accepted steps, (\d+) rejected, (\d+) evaluations",
+                                                  stats).groups())
+    assert acc >= n
+    assert evals == 12 * acc + 11 * rej + 1 + 4, stats   # before: n - 1 more
+    assert err < 1e-8                                 # seen: below 1e-12

@@ -130,8 +130,9 @@ def test_dop853_oscillator_matches_expm(solvers):
     assert err < 1e-9, err
     assert ode.n_rejected <= ode.n_accepted // 5
     # FSAL: 12 evaluations per accepted step (11 per rejected one), one at the start,
-    # the initial-step estimate's one, and nothing else
-    assert ode.n_rhs == 1 + 1 + 12 * ode.n_accepted + 11 * ode.n_rejected
+    # the initial-step estimate's one, and nothing else; the last call's FSAL evaluation
+    # at its end point is left to a next call (there is none)
+    assert ode.n_rhs == 1 + 1 + 12 * ode.n_accepted + 11 * ode.n_rejected - 1
 
 
 def test_dop853_is_cheaper_than_dopri5_at_tight_tolerance(solvers):

@@ -285,7 +285,8 @@ int bg_ode_dopri5(bg_ode *s, bg_ode_rhs f, void *ctx,
 /* ----------------------------------------------------------------------
  * Dormand-Prince 8(5,3) (DOP853 of Hairer, Norsett & Wanner, Solving ODEs I,
  * sect. II.5 and II.10): 12 stages of order 8, the 13th evaluation at the
- * new point is the first stage of the next step (FSAL).  Error estimate of
+ * new point is the first stage of the next step (FSAL; a call whose last step
+ * ends exactly on t1 leaves it to the next call).  Error estimate of
  * dop853.f: a 5th-order estimate err5 corrected by a 3rd-order one err3,
  *   err = h * |err5|^2 / sqrt(n * (|err5|^2 + 0.01 |err3|^2)),
  * both norms scaled by atol + rtol*max(|x0_i|, |x1_i|).  Dense output of
@@ -426,7 +427,12 @@ int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
             en = denom > 0.0 ? h * e5 / sqrt(denom * (double)n) : 0.0;
             if (!isfinite(en) || !all_finite(n, xn)) en = HUGE_VAL;
         }
-        if (en <= 1.0) {
+        /* a step that ends exactly on t1 needs no dense output, and f(t1, x(t1))
+         * is only the first stage of the next call's first step: it is left to
+         * that call (which evaluates it when f0 is not valid), so that it is
+         * not wasted when the inputs change at t1 (a sampled controller) */
+        const int defer = (tn == t1);
+        if (en <= 1.0 && !defer) {
             /* accepted: the FSAL evaluation at the new point */
             s->n_rhs++;
             int r_ = f(ctx, tn, xn, k[12]);
@@ -483,7 +489,7 @@ int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
                 s->h_a = tn - t;
                 s->h = (last && !s->overshoot) ? fmax(hnew, fmin(hprop, hmax)) : hnew;
                 if (s->max_step > 0.0) s->h = fmin(s->h, s->max_step);
-                if (s->f0 != NULL) {
+                if (s->f0 != NULL && !defer) {
                     memcpy(s->f0, k[0], (size_t)n * sizeof(double));
                     s->f0_valid = 1;
                 }

@@ -65,7 +65,10 @@ typedef struct {
        not NULL, a successful call leaves f(t1, x(t1)) in f0 and sets
        f0_valid; a call that finds f0_valid set uses f0 as f(t0, x) instead of
        evaluating it (the caller clears f0_valid whenever t, x, the inputs or
-       the parameters changed in between).  Every call clears it first. */
+       the parameters changed in between).  Every call clears it first.
+       DOP853 leaves f0_valid clear when its last step ends exactly on t1: that
+       evaluation would be wasted if the inputs change there, and the next
+       call makes it when they do not (the same value, so the same results). */
     double *f0;          /* n doubles, owned by the caller, or NULL          */
     int f0_valid;
     /* workspace, owned by the caller */
