@@ -515,6 +515,18 @@ class _Emitter:
             for x, _ in parts:
                 if x in local:
                     last[local[x]] = len(b.inner)
+        # a copy ``a = 1*b`` of an inner variable b has b's tangents: it reads
+        # b's doubles instead of copying them (1.0*g == g exactly), and b's
+        # doubles stay live until the last reader of any of its copies
+        same: dict = {}  # inner index -> inner index whose tangents it shares
+        for i, (a, parts) in enumerate(zip(b.inner, b.partials)):
+            if len(parts) == 1 and parts[0][0] in local and parts[0][1] == 1 \
+                    and masks[a.symbol] == masks[parts[0][0]]:
+                j = local[parts[0][0]]
+                same[i] = same.get(j, j)
+        for i in sorted(same):
+            r = same[i]
+            last[r] = max(last.get(r, r), last.get(i, i))
         free: dict = {}  # size -> offsets
         expiring: dict = {}  # inner index j -> (offset, size) of tangents last read by j
         top = 0
@@ -574,6 +586,10 @@ class _Emitter:
         for i, (a, parts) in enumerate(zip(b.inner, b.partials)):
             for off, size in expiring.pop(i - 1, ()):
                 free.setdefault(size, []).append(off)
+            if i in same:
+                if same[i] in base:
+                    base[i] = base[same[i]]
+                continue
             pn = partials(parts)
             qs = positions(masks[a.symbol])
             if not qs:
