@@ -60,7 +60,7 @@ def test_the_split_path_is_taken(monkeypatch):
     system = system_of("pendulum2")
     monkeypatch.setenv("BONDGRAPH_C_CHUNK", "0")
     plain = generate_c(system, jacobian=True)
-    monkeypatch.setenv("BONDGRAPH_C_CHUNK", "6")
+    monkeypatch.setenv("BONDGRAPH_C_CHUNK", "3")  # (copies write no line: the outputs are a few lines)
     split = generate_c(system, jacobian=True)
     assert len(split_units(plain)) == 1 and "bg__derivatives_0" not in plain
     units = split_units(split)

@@ -362,8 +362,12 @@ class _Emitter:
 
     def step(self, st, ind: str = "    ") -> None:
         if isinstance(st, Assign):
-            lhs = self.nm.new(st.symbol)
-            self.define(lhs, self.nm.expr(st.expr), ind)
+            if isinstance(st.expr, sp.Symbol) and st.expr in self.nm.names and st.symbol not in self.nm.names:
+                # a copy: the symbol takes the value's name, no statement (the
+                # assistant: 14.6 k of its 108 k lines)
+                self.nm.names[st.symbol] = self.nm.names[st.expr]
+            else:
+                self.define(self.nm.new(st.symbol), self.nm.expr(st.expr), ind)
             self.flush([st.symbol], ind)
         elif isinstance(st, Block):
             plan = None
@@ -454,10 +458,21 @@ class _Emitter:
         # and written twice: at tears = 0 and, renamed, after the solve
         for k, tv in enumerate(b.tears):
             nm.names[tv] = f"@T{k}@"
-        first = [nm.fresh(a.symbol) for a in b.inner]
-        texts = [nm.expr(a.expr) for a in b.inner]
+        # an inner copy of a named value (not of a tear) takes that value's
+        # name in both passes instead of a statement (first: None)
+        first, texts = [], []
+        for a in b.inner:
+            if isinstance(a.expr, sp.Symbol) and a.expr in nm.names \
+                    and not _TEAR_MARK.fullmatch(nm.names[a.expr]):
+                first.append(None)
+                texts.append(nm.names[a.expr])
+                nm.names[a.symbol] = texts[-1]
+            else:
+                first.append(nm.fresh(a.symbol))
+                texts.append(nm.expr(a.expr))
         for lhs, text in zip(first, texts):
-            self.define(lhs, _TEAR_MARK.sub("0.0", text), ind)
+            if lhs is not None:
+                self.define(lhs, _TEAR_MARK.sub("0.0", text), ind)
         for tv in b.tears:
             nm.names[tv] = "0.0"
         for i, r in enumerate(b.residuals):
@@ -469,13 +484,17 @@ class _Emitter:
         for k, tv in enumerate(b.tears):
             tears.append(nm.fresh(tv))
             self.define(tears[-1], f"0.0 - work[{ro + k}]", ind)
-        second = {old: nm.fresh(a.symbol) for old, a in zip(first, b.inner)}
+        second: dict = {}
 
         def again(m):
             return tears[int(m.group(1))] if m.group(1) is not None else second.get(m.group(0), m.group(0))
 
-        for old, text in zip(first, texts):
-            self.define(second[old], _AGAIN.sub(again, text), ind)
+        for old, text, a in zip(first, texts, b.inner):
+            if old is None:
+                nm.names[a.symbol] = _AGAIN.sub(again, text)
+            else:
+                second[old] = nm.fresh(a.symbol)
+                self.define(second[old], _AGAIN.sub(again, text), ind)
 
     def _loop_tangents(self, b: Block, ind: str, prefix: str, jo: int) -> None:
         """The Newton matrix of a linear block into ``work[jo..]``: :func:`emit_tangents` with loops.

@@ -1,0 +1,136 @@
+"""Less C for the same numbers: the tangent code of flat linear blocks (issue 9, C build at 56 DOF).
+
+In split C a linear block forms its Newton matrix by forward tangents over
+its tears (``_Emitter._loop_tangents``).  Two rules shrink that code without
+changing an operation on a value that is read:
+
+* a pure copy ``a = 1*b`` of an inner variable reads b's tangents instead of
+  copying them (``1.0*g == g`` exactly);
+* single tear positions with the same terms at equal steps are written by
+  one strided loop (``for (q_ = 6; q_ < 15; q_ += 2)``) instead of one
+  statement each.
+
+The checks: no copied tangent and no two single-position statements of one
+slot with the same terms are left (both fail on the code before); the numbers
+are the unsplit C's bit for bit (the unsplit C forms the matrix by
+:func:`bondgraph.codegen.python.emit_tangents`, without either rule) and the
+NumPy backend's to 1e-12 relative; and with every double of ``work`` set to
+NaN before the first call (so that a value read from a position nobody wrote,
+e.g. a shared tangent freed too early, would show) the results are still
+finite and the same.
+"""
+from __future__ import annotations
+
+import re
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent / "benchmarks"))
+from test_c_backend import random_points  # noqa: E402
+
+from bondgraph.codegen.c import compile_c_model, generate_c  # noqa: E402
+
+pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
+
+_TANGENT = re.compile(r"^\s*(?:for \(int q_ = \d+; q_ < \d+; (?:\+\+q_|q_ \+= \d+)\) )?G\[(\d+) \+ (q_|\d+)\] = (.*);$")
+_COPY = re.compile(r"^\s*(?:for \(int q_ = \d+; q_ < \d+; (?:\+\+q_|q_ \+= \d+)\) )?G\[\d+ \+ (?:q_|\d+)\] = 1\.0\*G\[(\d+) \+ (?:q_|\d+)\];$")
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("BONDGRAPH_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "bg-cache"))
+
+
+_SYSTEMS: dict = {}
+
+
+def system_of(name: str):
+    """``chain``: 4 identical 3D links (one block of 4 tears, no strides);
+    ``upper_body``: robots/upper_body.bg (16 DOF, a tree: strided positions)."""
+    if name not in _SYSTEMS:
+        from bench_scale import build_chain, build_file
+
+        from bondgraph.equations import compile_model
+
+        root = Path(__file__).resolve().parents[1]
+        model = build_chain(4) if name == "chain" else build_file(str(root / "robots" / f"{name}.bg"))
+        _SYSTEMS[name] = compile_model(model)
+    return _SYSTEMS[name]
+
+
+def _tangent_statements(source: str) -> list[tuple[str, str]]:
+    """(slot, terms with the position written as q_) of every tangent statement, in order."""
+    out = []
+    for line in source.splitlines():
+        m = _TANGENT.match(line)
+        if m:
+            q = m.group(2)
+            terms = m.group(3) if q == "q_" else m.group(3).replace(f" + {q}]", " + q_]")
+            out.append((m.group(1), terms))
+        else:
+            out.append(None)
+    return out
+
+
+@pytest.mark.parametrize("name", ["chain", "upper_body"])
+def test_no_copied_tangents_and_one_loop_per_slot_and_terms(name, monkeypatch):
+    monkeypatch.setenv("BONDGRAPH_C_CHUNK", "50")
+    source = generate_c(system_of(name), jacobian=False)
+    lines = source.splitlines()
+    assert sum(1 for s in _tangent_statements(source) if s) > 20  # the flat path with tangent loops is taken
+    if name == "upper_body":
+        assert "; q_ += " in source
+    st = _tangent_statements(source)
+    # one variable's tangent: successive tangent statements of one slot (a
+    # chunk boundary may fall between them); a copy is such a run whose every
+    # statement is 1.0 times one and the same slot
+    runs: list = []
+    for i, s in enumerate(st):
+        if s is None:
+            continue
+        if runs and st[runs[-1][0]][0] == s[0]:
+            runs[-1].append(i)
+        else:
+            runs.append([i])
+    copies = []
+    for run in runs:
+        sources = {m.group(1) for m in (_COPY.match(lines[i]) for i in run) if m}
+        if len(sources) == 1 and all(_COPY.match(lines[i]) for i in run):
+            copies.append(lines[run[0]])
+    assert copies == []
+    single = [s if s is not None and "for (int q_" not in x else None for s, x in zip(st, lines)]
+    # (two variables may follow each other at the same base: only statements
+    # that read tangents, and at different positions, count)
+    repeats = [lines[i] for i in range(1, len(st)) if single[i] is not None and single[i] == single[i - 1]
+               and "G[" in single[i][1]
+               and _TANGENT.match(lines[i]).group(2) != _TANGENT.match(lines[i - 1]).group(2)]
+    assert repeats == []
+
+
+@pytest.mark.parametrize("name", ["chain", pytest.param("upper_body", marks=pytest.mark.slow)])
+def test_same_bits_as_unsplit_and_numpy_and_nothing_unwritten_is_read(name, monkeypatch):
+    """upper_body: two builds of 15 k lines, about 15 s CPU."""
+    from bondgraph.codegen.python import generate_python
+
+    system = system_of(name)
+
+    monkeypatch.setenv("BONDGRAPH_C_CHUNK", "0")
+    plain = compile_c_model(system)
+    monkeypatch.setenv("BONDGRAPH_C_CHUNK", "50")
+    split = compile_c_model(system)
+    monkeypatch.delenv("BONDGRAPH_C_CHUNK")
+    assert "G[" in split.source and "G[" not in plain.source
+    split._wb[:] = np.nan  # noqa: SLF001: no value may come from a double nobody wrote
+    py = generate_python(system)
+    for t, x, u, p in random_points(system, n=4, seed=7):
+        d = split.derivatives(t, x, u, p)
+        assert np.all(np.isfinite(d))
+        np.testing.assert_array_equal(d, plain.derivatives(t, x, u, p))
+        np.testing.assert_array_equal(split.outputs(t, x, u, p), plain.outputs(t, x, u, p))
+        ref = py.derivatives(t, x, u, p)
+        assert np.max(np.abs(d - ref)) <= 1e-12 * max(1.0, np.max(np.abs(ref)))
