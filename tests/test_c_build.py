@@ -1,4 +1,4 @@
-"""Less C for the same numbers: the tangent code of flat linear blocks (issue 9, C build at 56 DOF).
+"""Less C for the same numbers: copies in the generated C (issue 9, C build at 56 DOF).
 
 In split C a linear block forms its Newton matrix by forward tangents over
 its tears (``_Emitter._loop_tangents``).  Two rules shrink that code without
@@ -6,18 +6,17 @@ changing an operation on a value that is read:
 
 * a pure copy ``a = 1*b`` of an inner variable reads b's tangents instead of
   copying them (``1.0*g == g`` exactly);
-* single tear positions with the same terms at equal steps are written by
-  one strided loop (``for (q_ = 6; q_ < 15; q_ += 2)``) instead of one
-  statement each.
+* a copy ``v = w`` of a named value (a program step, or an inner variable of
+  a flat block in either pass) takes w's C name instead of a statement.
 
-The checks: no copied tangent and no two single-position statements of one
-slot with the same terms are left (both fail on the code before); the numbers
-are the unsplit C's bit for bit (the unsplit C forms the matrix by
-:func:`bondgraph.codegen.python.emit_tangents`, without either rule) and the
-NumPy backend's to 1e-12 relative; and with every double of ``work`` set to
-NaN before the first call (so that a value read from a position nobody wrote,
-e.g. a shared tangent freed too early, would show) the results are still
-finite and the same.
+The checks: no copied tangent and no ``const double v1 = v0;`` are left (both
+fail on the code before: assistant.bg had 47 k and 14.6 k such lines of
+108 k); the numbers are the unsplit C's bit for bit (the unsplit C forms the
+matrix by :func:`bondgraph.codegen.python.emit_tangents`) and the NumPy
+backend's to 1e-12 relative; and with every double of ``work`` set to NaN
+before the first call (so that a value read from a double nobody wrote, e.g.
+a shared tangent freed too early, would show) the results are still finite
+and the same.
 """
 from __future__ import annotations
 
@@ -37,8 +36,8 @@ from bondgraph.codegen.c import compile_c_model, generate_c  # noqa: E402
 
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
 
-_TANGENT = re.compile(r"^\s*(?:for \(int q_ = \d+; q_ < \d+; (?:\+\+q_|q_ \+= \d+)\) )?G\[(\d+) \+ (q_|\d+)\] = (.*);$")
-_COPY = re.compile(r"^\s*(?:for \(int q_ = \d+; q_ < \d+; (?:\+\+q_|q_ \+= \d+)\) )?G\[\d+ \+ (?:q_|\d+)\] = 1\.0\*G\[(\d+) \+ (?:q_|\d+)\];$")
+_TANGENT = re.compile(r"^\s*(?:for \(int q_ = \d+; q_ < \d+; \+\+q_\) )?G\[(\d+) \+ (q_|\d+)\] = (.*);$")
+_COPY = re.compile(r"^\s*(?:for \(int q_ = \d+; q_ < \d+; \+\+q_\) )?G\[\d+ \+ (?:q_|\d+)\] = 1\.0\*G\[(\d+) \+ (?:q_|\d+)\];$")
 
 
 @pytest.fixture(autouse=True)
@@ -51,7 +50,7 @@ _SYSTEMS: dict = {}
 
 def system_of(name: str):
     """``chain``: 4 identical 3D links (one block of 4 tears, no strides);
-    ``upper_body``: robots/upper_body.bg (16 DOF, a tree: strided positions)."""
+    ``upper_body``: robots/upper_body.bg (16 DOF, a tree)."""
     if name not in _SYSTEMS:
         from bench_scale import build_chain, build_file
 
@@ -78,13 +77,11 @@ def _tangent_statements(source: str) -> list[tuple[str, str]]:
 
 
 @pytest.mark.parametrize("name", ["chain", "upper_body"])
-def test_no_copied_tangents_and_one_loop_per_slot_and_terms(name, monkeypatch):
+def test_no_copied_tangents_and_no_copied_values(name, monkeypatch):
     monkeypatch.setenv("BONDGRAPH_C_CHUNK", "50")
     source = generate_c(system_of(name), jacobian=False)
     lines = source.splitlines()
     assert sum(1 for s in _tangent_statements(source) if s) > 20  # the flat path with tangent loops is taken
-    if name == "upper_body":
-        assert "; q_ += " in source
     st = _tangent_statements(source)
     # one variable's tangent: successive tangent statements of one slot (a
     # chunk boundary may fall between them); a copy is such a run whose every
@@ -103,13 +100,7 @@ def test_no_copied_tangents_and_one_loop_per_slot_and_terms(name, monkeypatch):
         if len(sources) == 1 and all(_COPY.match(lines[i]) for i in run):
             copies.append(lines[run[0]])
     assert copies == []
-    single = [s if s is not None and "for (int q_" not in x else None for s, x in zip(st, lines)]
-    # (two variables may follow each other at the same base: only statements
-    # that read tangents, and at different positions, count)
-    repeats = [lines[i] for i in range(1, len(st)) if single[i] is not None and single[i] == single[i - 1]
-               and "G[" in single[i][1]
-               and _TANGENT.match(lines[i]).group(2) != _TANGENT.match(lines[i - 1]).group(2)]
-    assert repeats == []
+    assert [x for x in lines if re.fullmatch(r"\s*const double v\d+ = v\d+;", x)] == []
 
 
 @pytest.mark.parametrize("name", ["chain", pytest.param("upper_body", marks=pytest.mark.slow)])
