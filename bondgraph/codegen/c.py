@@ -38,6 +38,13 @@ by the contract function, and the chunks go into several translation units
 whole, which is what the FMU export compiles) built in parallel
 (``$BONDGRAPH_C_JOBS``) and linked into one library.  The numbers are the
 unsplit ones, bit for bit (``tests/test_c_split.py``).
+
+Copies write no C (``tests/test_c_build.py``): a program step or a flat
+block's inner variable that only copies a named value takes that value's C
+name, and in a flat block's tangent code a copy ``a = 1*b`` reads b's
+tangents instead of copying them (b's doubles stay live until the last reader
+of a).  On ``robots/assistant.bg`` (dense 56-tear block) the file went from
+108.5 k to 43.1 k lines.
 """
 from __future__ import annotations
 
