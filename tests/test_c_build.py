@@ -4,8 +4,10 @@ In split C a linear block forms its Newton matrix by forward tangents over
 its tears (``_Emitter._loop_tangents``).  Two rules shrink that code without
 changing an operation on a value that is read:
 
-* a pure copy ``a = 1*b`` of an inner variable reads b's tangents instead of
-  copying them (``1.0*g == g`` exactly);
+* a copy ``a = c*b`` of an inner variable with c = +-2^k (1, -1, 2, 0.5, ...)
+  reads b's tangents, with c folded into the factors of its readers, instead
+  of writing c times them (exact: scaling by a power of two commutes with
+  rounding);
 * a copy ``v = w`` of a named value (a program step, or an inner variable of
   a flat block in either pass) takes w's C name instead of a statement.
 
@@ -20,6 +22,7 @@ and the same.
 """
 from __future__ import annotations
 
+import math
 import re
 import shutil
 import sys
@@ -37,7 +40,14 @@ from bondgraph.codegen.c import compile_c_model, generate_c  # noqa: E402
 pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
 
 _TANGENT = re.compile(r"^\s*(?:for \(int q_ = \d+; q_ < \d+; \+\+q_\) )?G\[(\d+) \+ (q_|\d+)\] = (.*);$")
-_COPY = re.compile(r"^\s*(?:for \(int q_ = \d+; q_ < \d+; \+\+q_\) )?G\[\d+ \+ (?:q_|\d+)\] = 1\.0\*G\[(\d+) \+ (?:q_|\d+)\];$")
+_COPY = re.compile(r"^\s*(?:for \(int q_ = \d+; q_ < \d+; \+\+q_\) )?G\[\d+ \+ (?:q_|\d+)\] = "
+                   r"(-?\d+\.\d*)\*G\[(\d+) \+ (?:q_|\d+)\];$")
+
+
+def _copy_of(line: str):
+    """The slot a tangent statement copies with a factor +-2^k (1.0, -2.0, 0.5, ...), else None."""
+    m = _COPY.match(line)
+    return m.group(2) if m and math.frexp(abs(float(m.group(1))))[0] == 0.5 else None
 
 
 @pytest.fixture(autouse=True)
@@ -85,7 +95,7 @@ def test_no_copied_tangents_and_no_copied_values(name, monkeypatch):
     st = _tangent_statements(source)
     # one variable's tangent: successive tangent statements of one slot (a
     # chunk boundary may fall between them); a copy is such a run whose every
-    # statement is 1.0 times one and the same slot
+    # statement is +-2^k times one and the same slot
     runs: list = []
     for i, s in enumerate(st):
         if s is None:
@@ -96,8 +106,8 @@ def test_no_copied_tangents_and_no_copied_values(name, monkeypatch):
             runs.append([i])
     copies = []
     for run in runs:
-        sources = {m.group(1) for m in (_COPY.match(lines[i]) for i in run) if m}
-        if len(sources) == 1 and all(_COPY.match(lines[i]) for i in run):
+        sources = [_copy_of(lines[i]) for i in run]
+        if None not in sources and len(set(sources)) == 1:
             copies.append(lines[run[0]])
     assert copies == []
     assert [x for x in lines if re.fullmatch(r"\s*const double v\d+ = v\d+;", x)] == []

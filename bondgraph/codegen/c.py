@@ -117,6 +117,14 @@ _SINGULAR, _NAN_MATRIX, _NO_CONVERGENCE, _NAN_DERIVATIVE, _NAN_JACOBIAN, _NL_FAI
 _WORK_HEADER = 2
 
 
+def _power_of_two(d) -> bool:
+    """Whether the sympy number ``d`` is +-2^k (a factor that scales a double exactly, far from over/underflow)."""
+    if not getattr(d, "is_Number", False) or d == 0:
+        return False
+    v = abs(float(d))
+    return math.frexp(v)[0] == 0.5 and 2.0 ** -600 < v < 2.0 ** 600
+
+
 def _warm_slots(system: EquationSystem) -> tuple[dict, int]:
     """Offsets in ``work`` of the warm starts of the nonlinear blocks, and the first free offset."""
     slots, off = {}, _WORK_HEADER
@@ -541,15 +549,18 @@ class _Emitter:
             for x, _ in parts:
                 if x in local:
                     last[local[x]] = len(b.inner)
-        # a copy ``a = 1*b`` of an inner variable b has b's tangents: it reads
-        # b's doubles instead of copying them (1.0*g == g exactly), and b's
-        # doubles stay live until the last reader of any of its copies
+        # a copy ``a = c*b`` of an inner variable b, c = +-2^k, has c times b's
+        # tangents: its readers read b's doubles with c folded into their
+        # factor (exact: scaling by a power of two commutes with rounding),
+        # and b's doubles stay live until the last reader of any of its copies
         same: dict = {}  # inner index -> inner index whose tangents it shares
+        scale: dict = {}  # inner index -> c of its tangents = c * the shared ones
         for i, (a, parts) in enumerate(zip(b.inner, b.partials)):
-            if len(parts) == 1 and parts[0][0] in local and parts[0][1] == 1 \
+            if len(parts) == 1 and parts[0][0] in local and _power_of_two(parts[0][1]) \
                     and masks[a.symbol] == masks[parts[0][0]]:
                 j = local[parts[0][0]]
                 same[i] = same.get(j, j)
+                scale[i] = scale.get(j, 1.0) * float(parts[0][1])
         for i in sorted(same):
             r = same[i]
             last[r] = max(last.get(r, r), last.get(i, i))
@@ -563,13 +574,14 @@ class _Emitter:
         def partials(parts) -> list:
             out = []
             for a, d in parts:
+                c = scale.get(local.get(a), 1.0)
                 if d.is_Number:
-                    out.append((a, nm.expr(d)))
+                    out.append((a, nm.expr(d) if c == 1.0 else _c_double(float(d) * c)))
                 else:
                     pd[0] += 1
                     name = f"{prefix}pd{pd[0]}"
                     self.define(name, nm.expr(d), ind)
-                    out.append((a, name))
+                    out.append((a, name if c == 1.0 else f"({_c_double(c)}*{name})"))
             return out
 
         def active(pn, q: int) -> tuple:
