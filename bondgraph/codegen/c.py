@@ -41,10 +41,11 @@ unsplit ones, bit for bit (``tests/test_c_split.py``).
 
 Copies write no C (``tests/test_c_build.py``): a program step or a flat
 block's inner variable that only copies a named value takes that value's C
-name, and in a flat block's tangent code a copy ``a = 1*b`` reads b's
-tangents instead of copying them (b's doubles stay live until the last reader
-of a).  On ``robots/assistant.bg`` (dense 56-tear block) the file went from
-108.5 k to 43.1 k lines.
+name, and in a flat block's tangent code a copy ``a = c*b`` with c = +-2^k
+reads b's tangents, c folded into its readers' factors, instead of writing
+them (b's doubles stay live until the last reader of a; exact, since scaling
+by a power of two commutes with rounding).  On ``robots/assistant.bg`` (dense
+56-tear block) the file went from 108.5 k to 41.6 k lines.
 """
 from __future__ import annotations
 
