@@ -38,6 +38,14 @@ by the contract function, and the chunks go into several translation units
 whole, which is what the FMU export compiles) built in parallel
 (``$BONDGRAPH_C_JOBS``) and linked into one library.  The numbers are the
 unsplit ones, bit for bit (``tests/test_c_split.py``).
+
+Copies write no C (``tests/test_c_build.py``): a program step or a flat
+block's inner variable that only copies a named value takes that value's C
+name, and in a flat block's tangent code a copy ``a = c*b`` with c = +-2^k
+reads b's tangents, c folded into its readers' factors, instead of writing
+them (b's doubles stay live until the last reader of a; exact, since scaling
+by a power of two commutes with rounding).  On ``robots/assistant.bg`` (dense
+56-tear block) the file went from 108.5 k to 41.6 k lines.
 """
 from __future__ import annotations
 
@@ -108,6 +116,14 @@ UNIT_LINES = 8000
 # reason codes written to work[1]
 _SINGULAR, _NAN_MATRIX, _NO_CONVERGENCE, _NAN_DERIVATIVE, _NAN_JACOBIAN, _NL_FAILED = 1, 2, 3, 4, 5, 6
 _WORK_HEADER = 2
+
+
+def _power_of_two(d) -> bool:
+    """Whether the sympy number ``d`` is +-2^k (a factor that scales a double exactly, far from over/underflow)."""
+    if not getattr(d, "is_Number", False) or d == 0:
+        return False
+    v = abs(float(d))
+    return math.frexp(v)[0] == 0.5 and 2.0 ** -600 < v < 2.0 ** 600
 
 
 def _warm_slots(system: EquationSystem) -> tuple[dict, int]:
@@ -362,8 +378,12 @@ class _Emitter:
 
     def step(self, st, ind: str = "    ") -> None:
         if isinstance(st, Assign):
-            lhs = self.nm.new(st.symbol)
-            self.define(lhs, self.nm.expr(st.expr), ind)
+            if isinstance(st.expr, sp.Symbol) and st.expr in self.nm.names and st.symbol not in self.nm.names:
+                # a copy: the symbol takes the value's name, no statement (the
+                # assistant: 14.6 k of its 108 k lines)
+                self.nm.names[st.symbol] = self.nm.names[st.expr]
+            else:
+                self.define(self.nm.new(st.symbol), self.nm.expr(st.expr), ind)
             self.flush([st.symbol], ind)
         elif isinstance(st, Block):
             plan = None
@@ -454,10 +474,21 @@ class _Emitter:
         # and written twice: at tears = 0 and, renamed, after the solve
         for k, tv in enumerate(b.tears):
             nm.names[tv] = f"@T{k}@"
-        first = [nm.fresh(a.symbol) for a in b.inner]
-        texts = [nm.expr(a.expr) for a in b.inner]
+        # an inner copy of a named value (not of a tear) takes that value's
+        # name in both passes instead of a statement (first: None)
+        first, texts = [], []
+        for a in b.inner:
+            if isinstance(a.expr, sp.Symbol) and a.expr in nm.names \
+                    and not _TEAR_MARK.fullmatch(nm.names[a.expr]):
+                first.append(None)
+                texts.append(nm.names[a.expr])
+                nm.names[a.symbol] = texts[-1]
+            else:
+                first.append(nm.fresh(a.symbol))
+                texts.append(nm.expr(a.expr))
         for lhs, text in zip(first, texts):
-            self.define(lhs, _TEAR_MARK.sub("0.0", text), ind)
+            if lhs is not None:
+                self.define(lhs, _TEAR_MARK.sub("0.0", text), ind)
         for tv in b.tears:
             nm.names[tv] = "0.0"
         for i, r in enumerate(b.residuals):
@@ -469,13 +500,17 @@ class _Emitter:
         for k, tv in enumerate(b.tears):
             tears.append(nm.fresh(tv))
             self.define(tears[-1], f"0.0 - work[{ro + k}]", ind)
-        second = {old: nm.fresh(a.symbol) for old, a in zip(first, b.inner)}
+        second: dict = {}
 
         def again(m):
             return tears[int(m.group(1))] if m.group(1) is not None else second.get(m.group(0), m.group(0))
 
-        for old, text in zip(first, texts):
-            self.define(second[old], _AGAIN.sub(again, text), ind)
+        for old, text, a in zip(first, texts, b.inner):
+            if old is None:
+                nm.names[a.symbol] = _AGAIN.sub(again, text)
+            else:
+                second[old] = nm.fresh(a.symbol)
+                self.define(second[old], _AGAIN.sub(again, text), ind)
 
     def _loop_tangents(self, b: Block, ind: str, prefix: str, jo: int) -> None:
         """The Newton matrix of a linear block into ``work[jo..]``: :func:`emit_tangents` with loops.
@@ -515,6 +550,21 @@ class _Emitter:
             for x, _ in parts:
                 if x in local:
                     last[local[x]] = len(b.inner)
+        # a copy ``a = c*b`` of an inner variable b, c = +-2^k, has c times b's
+        # tangents: its readers read b's doubles with c folded into their
+        # factor (exact: scaling by a power of two commutes with rounding),
+        # and b's doubles stay live until the last reader of any of its copies
+        same: dict = {}  # inner index -> inner index whose tangents it shares
+        scale: dict = {}  # inner index -> c of its tangents = c * the shared ones
+        for i, (a, parts) in enumerate(zip(b.inner, b.partials)):
+            if len(parts) == 1 and parts[0][0] in local and _power_of_two(parts[0][1]) \
+                    and masks[a.symbol] == masks[parts[0][0]]:
+                j = local[parts[0][0]]
+                same[i] = same.get(j, j)
+                scale[i] = scale.get(j, 1.0) * float(parts[0][1])
+        for i in sorted(same):
+            r = same[i]
+            last[r] = max(last.get(r, r), last.get(i, i))
         free: dict = {}  # size -> offsets
         expiring: dict = {}  # inner index j -> (offset, size) of tangents last read by j
         top = 0
@@ -525,13 +575,14 @@ class _Emitter:
         def partials(parts) -> list:
             out = []
             for a, d in parts:
+                c = scale.get(local.get(a), 1.0)
                 if d.is_Number:
-                    out.append((a, nm.expr(d)))
+                    out.append((a, nm.expr(d) if c == 1.0 else _c_double(float(d) * c)))
                 else:
                     pd[0] += 1
                     name = f"{prefix}pd{pd[0]}"
                     self.define(name, nm.expr(d), ind)
-                    out.append((a, name))
+                    out.append((a, name if c == 1.0 else f"({_c_double(c)}*{name})"))
             return out
 
         def active(pn, q: int) -> tuple:
@@ -574,6 +625,10 @@ class _Emitter:
         for i, (a, parts) in enumerate(zip(b.inner, b.partials)):
             for off, size in expiring.pop(i - 1, ()):
                 free.setdefault(size, []).append(off)
+            if i in same:
+                if same[i] in base:
+                    base[i] = base[same[i]]
+                continue
             pn = partials(parts)
             qs = positions(masks[a.symbol])
             if not qs:
