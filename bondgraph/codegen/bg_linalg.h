@@ -67,6 +67,58 @@ static inline int bg_scatter_lu_solve(int n, int m, const int *pos, const double
     return bg_lu_solve(n, A, b, piv);
 }
 
+/* A diagonal block of the structured solve (bondgraph/codegen/blocksolve.py,
+ * block_elimination): C := D^-1 C in place by LU with partial pivoting, D m*m
+ * and C m*nc row-major (D destroyed).  Returns 0.0, or HUGE_VAL when a pivot is
+ * at most 1e-14 of D's largest entry or an entry is not finite (the generated
+ * code then takes its dense fallback). */
+static inline double bg_block_solve(int m, int nc, double *D, double *C)
+{
+    double scale = 0.0;
+    for (int i = 0; i < m * m; ++i) {
+        double a = fabs(D[i]);
+        if (!(a <= HUGE_VAL)) return HUGE_VAL; /* NaN */
+        if (a > scale) scale = a;
+    }
+    for (int i = 0; i < m * nc; ++i)
+        if (!(fabs(C[i]) < HUGE_VAL)) return HUGE_VAL;
+    if (!(scale > 0.0) || scale == HUGE_VAL) return HUGE_VAL;
+    for (int k = 0; k < m; ++k) {
+        int p = k;
+        double big = fabs(D[k * m + k]);
+        for (int i = k + 1; i < m; ++i) {
+            double v = fabs(D[i * m + k]);
+            if (v > big) { big = v; p = i; }
+        }
+        if (!(big > 1e-14 * scale)) return HUGE_VAL;
+        if (p != k) {
+            for (int j = k; j < m; ++j) {
+                double t = D[k * m + j]; D[k * m + j] = D[p * m + j]; D[p * m + j] = t;
+            }
+            for (int j = 0; j < nc; ++j) {
+                double t = C[k * nc + j]; C[k * nc + j] = C[p * nc + j]; C[p * nc + j] = t;
+            }
+        }
+        double inv = 1.0 / D[k * m + k];
+        for (int i = k + 1; i < m; ++i) {
+            double l = D[i * m + k] * inv;
+            if (l != 0.0) {
+                for (int j = k + 1; j < m; ++j) D[i * m + j] -= l * D[k * m + j];
+                for (int j = 0; j < nc; ++j) C[i * nc + j] -= l * C[k * nc + j];
+            }
+        }
+    }
+    for (int i = m - 1; i >= 0; --i) {
+        double inv = 1.0 / D[i * m + i];
+        for (int j = 0; j < nc; ++j) {
+            double s = C[i * nc + j];
+            for (int k = i + 1; k < m; ++k) s -= D[i * m + k] * C[k * nc + j];
+            C[i * nc + j] = s * inv;
+        }
+    }
+    return 0.0;
+}
+
 /* ------------------------------------------------------------------
  * Robust Newton for the nonlinear algebraic loops of generated models.
  *

@@ -753,6 +753,8 @@ def _plan(b) -> Plan | None:
             best = (cost, size)
     if best is None:
         return None
+    if PIVOTING == "block":
+        return _block_plan(b)
     blk, ngroups = local_block(b, best[1])
     if blk is None:
         return None
@@ -767,6 +769,17 @@ def _plan(b) -> Plan | None:
     if MODE != "structured" and not cost < GAIN * dense:
         return None
     blk._point = getattr(b, "_point", None)
+    if PIVOTING == "block":
+        el = block_elimination(blk.res_masks, blk.groups, _point_rows(blk, None))
+        if el is None:
+            return None
+        steps, flops = el
+        cost = _tangent_cost(blk) + flops
+        if MODE != "structured" and not cost < GAIN * dense:
+            return None
+        plan = Plan(blk, steps, ngroups, cost, dense)
+        plan.cluster = best[1]
+        return plan
     el = _safe_order(blk, steps, flops)
     if el is None:
         return None
@@ -821,9 +834,12 @@ def _safe_order(blk, steps: list, flops: int) -> tuple[list, int] | None:
     return None
 
 
-def _point_rows(blk) -> list:
-    """The Newton matrix at the initial point: per residual {column: value, or None if unknown}."""
-    point = getattr(blk, "_point", None)
+def _point_rows(blk, point=False) -> list:
+    """The Newton matrix at the initial point: per residual {column: value, or None if unknown}.
+
+    With ``point=None`` only numbers are known: the entries that are constants."""
+    if point is False:
+        point = getattr(blk, "_point", None)
     index = {tv: k for k, tv in enumerate(blk.tears)}
     cache: dict = {}
 
@@ -926,7 +942,7 @@ def _unsafe_pivots(blk, steps, rows: list | None = None) -> list:
 _NUMBER = re.compile(r"\d+(?:\.\d*)?(?:e[-+]?\d+)?")
 _NAME = re.compile(r"[A-Za-z_]\w*(?:\[\d+\])?")
 def emit_solve(plan: Plan, rows: list, res: list[str], emit, prefix: str = "_",
-               entry=None) -> tuple[list[str], list[str], dict]:
+               entry=None, solve_block=None) -> tuple[list[str], list[str], dict]:
     """Straight-line sparse LU of the Newton matrix of ``plan.block``.
 
     ``rows[i]`` are the (column, expression) entries of row i (from
@@ -938,6 +954,10 @@ def emit_solve(plan: Plan, rows: list, res: list[str], emit, prefix: str = "_",
     ``{(row, col): name}`` (for the dense fallback).  Locals are named
     ``<prefix><kind><count>``; ``entry(lhs, rhs)``, when given, writes the
     matrix entries instead of ``emit`` (the C backend also stores them).
+    A block step (:func:`block_elimination`) calls ``solve_block(D, C)`` with the texts of
+    its diagonal block and of its right-hand columns (the right columns, then the
+    right-hand side), which returns the texts of ``D^-1 C`` and the name of a value to check
+    (or None).
     """
     cur: dict = {}
     count = [0]
@@ -963,7 +983,31 @@ def emit_solve(plan: Plan, rows: list, res: list[str], emit, prefix: str = "_",
     b = {i: res[i] for i in range(len(rows))}
     inv: dict = {}
     checks: list[str] = []
-    for p, k, below, right in plan.steps:
+    blocks: dict = {}  # block step index -> (its solution X by row, the right columns)
+    for si, step in enumerate(plan.steps):
+        if _is_block_step(step):
+            _tag, ps, ks, below, right = step
+            dm = [[cur.get((p, k), "0.0") for k in ks] for p in ps]
+            cm = [[cur.get((p, j), "0.0") for j in right] + [b[p]] for p in ps]
+            xm, check = solve_block(dm, cm)
+            if check is not None:
+                checks.append(check)
+            blocks[si] = xm
+            nr = len(right)
+            for i in below:
+                a_ik = [(c, cur[(i, k)]) for c, k in enumerate(ks) if (i, k) in cur]
+                for jj, j in enumerate(right):
+                    prods = " + ".join(f"{a}*{xm[c][jj]}" for c, a in a_ik)
+                    old = cur.get((i, j))
+                    nm = new("u")
+                    emit(nm, f"{old} - ({prods})" if old is not None else f"-({prods})")
+                    cur[(i, j)] = nm
+                prods = " + ".join(f"{a}*{xm[c][nr]}" for c, a in a_ik)
+                nm = new("b")
+                emit(nm, f"{b[i]} - ({prods})")
+                b[i] = nm
+            continue
+        p, k, below, right = step
         piv = cur.get((p, k))
         if piv is None:
             piv = "0.0"
@@ -1001,7 +1045,19 @@ def emit_solve(plan: Plan, rows: list, res: list[str], emit, prefix: str = "_",
         if inv[k] is not None and not checked:  # the pivot's inverse is not in a checked multiplier
             checks.append(inv[k])
     x: dict = {}
-    for p, k, below, right in reversed(plan.steps):
+    for si in reversed(range(len(plan.steps))):
+        step = plan.steps[si]
+        if _is_block_step(step):
+            _tag, ps, ks, below, right = step
+            xm = blocks[si]
+            nr = len(right)
+            for c, k in enumerate(ks):
+                s = xm[c][nr] + "".join(f" - {xm[c][jj]}*{x[j]}" for jj, j in enumerate(right))
+                nm = new("x")
+                emit(nm, s)
+                x[k] = nm
+            continue
+        p, k, below, right = step
         terms = [b[p]]
         for j in right:
             a_kj = cur.get((p, j))
@@ -1045,7 +1101,17 @@ def emit_python(plan: Plan, original, nm, lines: list[str], indent: str) -> None
     rows = emit_tangents(b, nm.expr, lambda lhs, rhs: lines.append(f"{indent}{lhs} = {rhs}"))
     ii = indent + "    "
     lines.append(f"{indent}try:")
-    xs, checks, orig = emit_solve(plan, rows, res, lambda lhs, rhs: lines.append(f"{ii}{lhs} = {rhs}"))
+    nb = [0]
+
+    def solve_block(dm, cm):
+        nb[0] += 1
+        name = f"_X{nb[0]}"
+        lines.append(f"{ii}{name} = _block_solve([{', '.join('[' + ', '.join(r) + ']' for r in dm)}], "
+                     f"[{', '.join('[' + ', '.join(r) + ']' for r in cm)}])")
+        return [[f"{name}[{r}][{c}]" for c in range(len(cm[0]))] for r in range(len(cm))], None
+
+    xs, checks, orig = emit_solve(plan, rows, res, lambda lhs, rhs: lines.append(f"{ii}{lhs} = {rhs}"),
+                                  solve_block=solve_block)
     lines.append(f"{ii}_ok = True")
     lines.extend(ii + s for s in _check_lines(checks, "py", "_ok"))
     lines.append(f"{indent}except ZeroDivisionError:")
@@ -1186,7 +1252,12 @@ def work_need(plan: Plan) -> int:
     """Doubles of ``work`` (from its first free offset) that :func:`emit_c` uses for ``plan``."""
     n = plan.block.size
     entries = sum(bin(m).count("1") for m in plan.block.res_masks)
-    return entries + n + (n * n if n <= MAX_FALLBACK else 0)
+    return entries + n + (n * n if n <= MAX_FALLBACK else 0) + _scratch(plan)
+
+
+def _scratch(plan: Plan) -> int:
+    """Doubles of ``work`` for the diagonal blocks and right-hand columns of the block steps."""
+    return sum(len(s[1]) * (len(s[1]) + len(s[4]) + 1) for s in plan.steps if _is_block_step(s))
 
 
 _DEFINES = re.compile(r"\s*const double (\w+) = ")
@@ -1394,9 +1465,28 @@ def emit_c(em, plan: Plan, original, ind: str, singular: int, nan: int, live=Non
         stored.append(slot)
         return slot
 
-    xs, checks, orig = emit_solve(plan, rows, res, define, P, entry)
+    so = [jo + (n * n if n <= MAX_FALLBACK else 0)]
+
+    def solve_block(dm, cm):
+        # D and C stored in work, D^-1 C in place of C by bg_block_solve (partial pivoting);
+        # the comments name what the call reads and, in its readers, the call (for _schedule)
+        m, nc = len(dm), len(cm[0])
+        o, oc = so[0], so[0] + m * m
+        so[0] += m * (m + nc)
+        for r in range(m):
+            for c in range(m):
+                L.append(f"{ind}work[{o + r * m + c}] = {dm[r][c]};")
+        for r in range(m):
+            for c in range(nc):
+                L.append(f"{ind}work[{oc + r * nc + c}] = {cm[r][c]};")
+        name = f"{P}bs{len(L)}"
+        slots = " ".join(f"work[{x}]" for x in range(o, oc + m * nc))
+        define(name, f"bg_block_solve({m}, {nc}, work + {o}, work + {oc}) /* {slots} */")
+        return [[f"work[{oc + r * nc + c}] /* {name} */" for c in range(nc)] for r in range(m)], name
+
+    xs, checks, orig = emit_solve(plan, rows, res, define, P, entry, solve_block)
     # the entries in the order of the elimination's pivot rows (group by group)
-    rank = {p: r for r, (p, _k, _b, _r) in enumerate(plan.steps)}
+    rank = {p: r for r, p in enumerate(p for st in plan.steps for p in step_rows(st))}
     row_of = {c: i for (i, _k), c in orig.items()}
     L[start:start + len(stored)] = sorted(L[start:start + len(stored)],
                                           key=lambda x: rank[row_of[x.split(" = ", 1)[0].strip()]])
@@ -1462,3 +1552,221 @@ def emit_c(em, plan: Plan, original, ind: str, singular: int, nan: int, live=Non
             define(second[old], _AGAIN.sub(again, text))
     tally("inner, again", start)
     em.lines.extend(_schedule(L, sections, bundle))
+
+
+# ------------------------------------------------------------------ block pivoting
+#: "block": each group's pivots that are not safe by construction are eliminated together as one
+#: small dense block with run-time partial pivoting (:func:`block_elimination`); "static": the
+#: scalar static order of :func:`elimination` (with :func:`_safe_order`), as before
+PIVOTING = os.environ.get("BONDGRAPH_BLOCK_PIVOTING", "block")
+#: a diagonal block whose largest pivot is below this of its largest entry sends the whole block
+#: to the dense fallback (as bg_lu_solve)
+BLOCK_PIVOT = 1e-14
+#: an unmodified constant entry is a static pivot when its magnitude is within these bounds
+STATIC_PIVOT = (0.5, 2.0)
+
+
+def _is_block_step(step) -> bool:
+    return len(step) == 5
+
+
+def step_rows(step) -> list:
+    """The pivot rows of one elimination step (scalar ``(p, k, below, right)`` or block
+    ``("block", rows, cols, below, right)``)."""
+    return list(step[1]) if _is_block_step(step) else [step[0]]
+
+
+def block_elimination(res_masks: list[int], group: list, constant: list) -> tuple[list, int] | None:
+    """Elimination by group, leaves to root: (steps, flops), or None (no forest, no matching).
+
+    Per group, first the columns whose pivot (their matched row) is an unmodified constant
+    entry of magnitude within :data:`STATIC_PIVOT` (a substitution by an equation of
+    coefficient +-1, as the tearing itself does), one by one in Markowitz order: scalar steps
+    ``(p, k, below, right)``.  Then the group's other columns and their matched rows as one
+    dense diagonal block, factored at run time with partial pivoting over its rows: a step
+    ``("block", rows, cols, below, right)``; the Schur complement goes onto ``below`` x
+    ``right``.  ``constant[i]`` maps the columns of row i to their value where the entry is a
+    number (None otherwise).
+    """
+    n = len(res_masks)
+    order = group_order(res_masks, group)
+    if order is None:
+        order = _min_degree_groups(res_masks, group)
+    rows = {i: set(_bits(m)) for i, m in enumerate(res_masks)}
+    if all(i in rows[i] for i in range(n)):
+        row_of = list(range(n))
+    else:
+        bg = nx.Graph()
+        left = list(range(n))
+        bg.add_nodes_from(left)
+        bg.add_nodes_from(range(n, 2 * n))
+        for i, cs in rows.items():
+            bg.add_edges_from((i, n + k) for k in cs)
+        match = nx.bipartite.maximum_matching(bg, top_nodes=left)
+        if sum(1 for k in range(n) if n + k in match) < n:
+            return None
+        row_of = [match[n + k] for k in range(n)]
+    cols: dict = {k: set() for k in range(n)}
+    for i, cs in rows.items():
+        for k in cs:
+            cols[k].add(i)
+    rank = {g: r for r, g in enumerate(order)}
+    stages = [set() for _ in order]
+    for k in range(n):
+        stages[rank[group[k]]].add(k)
+    modified: set = set()
+    lo, hi = STATIC_PIVOT
+
+    def static_ok(k):
+        p = row_of[k]
+        if (p, k) in modified:
+            return False
+        v = constant[p].get(k)
+        return v is not None and lo <= abs(v) <= hi
+
+    steps, flops = [], 0
+    for stage in stages:
+        while True:
+            cand = [k for k in stage if static_ok(k)]
+            if not cand:
+                break
+            k = min(cand, key=lambda c: ((len(cols[c]) - 1) * (len(rows[row_of[c]]) - 1), c))
+            stage.discard(k)
+            p = row_of[k]
+            below = sorted(cols[k] - {p})
+            right = sorted(rows[p] - {k})
+            for i in below:
+                ri = rows[i]
+                ri.discard(k)
+                for j in right:
+                    modified.add((i, j))
+                    if j not in ri:
+                        ri.add(j)
+                        cols[j].add(i)
+            for j in right:
+                cols[j].discard(p)
+            del rows[p]
+            del cols[k]
+            steps.append((p, k, below, right))
+            flops += len(below) * (2 * len(right) + 3) + 2 * len(right) + 1
+        if not stage:
+            continue
+        ks = sorted(stage)
+        ps = [row_of[k] for k in ks]
+        pset, kset = set(ps), set(ks)
+        below = sorted(set().union(*(cols[k] for k in ks)) - pset)
+        right = sorted(set().union(*(rows[p] for p in ps)) - kset)
+        for i in below:
+            ri = rows[i]
+            ri -= kset
+            for j in right:
+                modified.add((i, j))
+                if j not in ri:
+                    ri.add(j)
+                    cols[j].add(i)
+        for j in right:
+            cols[j] -= pset
+        for p in ps:
+            del rows[p]
+        for k in ks:
+            del cols[k]
+        stage.clear()
+        m, nc = len(ks), len(right) + 1
+        # LU with pivot search and swaps (twice a flop), the solve of nc columns, the update
+        # of the rows below (dense over the block's columns) and the back substitution
+        flops += 2 * (2 * m ** 3 // 3) + 2 * m * m * nc + 2 * len(below) * m * nc + 2 * m * len(right)
+        steps.append(("block", ps, ks, below, right))
+    return steps, flops
+
+
+def _block_plan(b) -> Plan | None:
+    """:func:`_plan` with :func:`block_elimination`: the cheapest granularity among
+    :data:`CLUSTER_SIZES` by the block elimination's estimated cost (which reads the constant
+    entries, so the partials), or None when it is not below :data:`GAIN` of the dense cost."""
+    n = b.size
+    dense = _tangent_cost(b) + 2 * (2 * n ** 3 // 3 + 2 * n * n)
+    best, seen = None, []
+    for size in CLUSTER_SIZES:
+        shape, _ng = local_block(b, size, structure_only=True)
+        if shape is None:
+            continue
+        sig = (tuple(shape.res_masks), tuple(shape.groups))
+        if sig in seen:
+            continue
+        seen.append(sig)
+        blk, ngroups = local_block(b, size)
+        if blk is None:
+            continue
+        el = block_elimination(blk.res_masks, blk.groups, _point_rows(blk, None))
+        if el is None:
+            continue
+        cost = _tangent_cost(blk) + el[1]
+        if best is None or cost < best[0]:
+            best = (cost, size, blk, ngroups, el[0])
+    if best is None:
+        return None
+    cost, size, blk, ngroups, steps = best
+    if MODE != "structured" and not cost < GAIN * dense:
+        return None
+    blk._point = getattr(b, "_point", None)
+    plan = Plan(blk, steps, ngroups, cost, dense)
+    plan.cluster = size
+    return plan
+
+
+def _min_degree_groups(res_masks: list[int], group: list) -> list:
+    """The groups in minimum-degree order of their coupling graph (the elimination game: a
+    group eliminated couples its neighbours; ties by name): leaves first on a tree with a few
+    extra couplings (the fingers' joints that read their grandparent's variables)."""
+    adj: dict = {g: set() for g in set(group)}
+    for i, m in enumerate(res_masks):
+        for k in _bits(m):
+            if group[i] != group[k]:
+                adj[group[i]].add(group[k])
+                adj[group[k]].add(group[i])
+    order = []
+    heap = [(len(nb), str(g), g) for g, nb in adj.items()]
+    heapq.heapify(heap)
+    while heap:
+        d, _s, g = heapq.heappop(heap)
+        if g not in adj or d != len(adj[g]):
+            continue
+        nb = adj.pop(g)
+        order.append(g)
+        for h in nb:
+            adj[h].discard(g)
+            adj[h] |= nb - {h}
+        for h in nb:
+            heapq.heappush(heap, (len(adj[h]), str(h), h))
+    return order
+
+
+def block_solve(d: list, c: list) -> list:
+    """``d^-1 c`` by LU with partial pivoting (the NumPy backend's diagonal blocks).
+
+    Raises ZeroDivisionError when a pivot is at most :data:`BLOCK_PIVOT` of the block's
+    largest entry or an entry is not finite (the generated code then takes the dense
+    fallback), as ``bg_block_solve`` in bg_linalg.h.
+    """
+    import numpy as np
+
+    a = np.array(d, dtype=float)
+    x = np.array(c, dtype=float)
+    m = len(a)
+    scale = float(np.abs(a).max()) if m else 0.0
+    if not np.isfinite(scale) or not np.isfinite(x).all() or scale == 0.0:
+        raise ZeroDivisionError("block")
+    for k in range(m):
+        p = k + int(np.argmax(np.abs(a[k:, k])))
+        if not abs(a[p, k]) > BLOCK_PIVOT * scale:
+            raise ZeroDivisionError("block")
+        if p != k:
+            a[[k, p]] = a[[p, k]]
+            x[[k, p]] = x[[p, k]]
+        if k + 1 < m:
+            l = a[k + 1:, k] / a[k, k]
+            a[k + 1:, k:] -= np.outer(l, a[k, k:])
+            x[k + 1:] -= np.outer(l, x[k])
+    for k in reversed(range(m)):
+        x[k] = (x[k] - a[k, k + 1:] @ x[k + 1:]) / a[k, k]
+    return x.tolist()
