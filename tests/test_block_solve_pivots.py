@@ -53,6 +53,13 @@ def _replay(a: np.ndarray, r: np.ndarray, steps: list) -> tuple[np.ndarray, np.n
     return x, np.array(pivots)
 
 
+@pytest.fixture(autouse=True)
+def static_pivots(monkeypatch):
+    """This file tests the scalar static order (the default is the block pivoting of
+    tests/test_block_solve_blocks.py)."""
+    monkeypatch.setattr(blocksolve, "PIVOTING", "static")
+
+
 @pytest.fixture
 def retry(monkeypatch):
     """Ordering again on (the default refuses the first order with an unsafe pivot)."""
