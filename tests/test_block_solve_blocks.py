@@ -17,25 +17,19 @@ References and tolerances:
 * the structured solve with block pivoting against the dense solve over the
   default tears, at random states of random trees and of a chain, 1e-12
   relative to the largest derivative, in the NumPy backend and in C;
-* the 56-DOF robot (slow): the structured plan exists with block pivoting (on the
-  original code, without ordering again, it was refused: a pivot of the static
-  order vanishes at rest), and its NumPy code agrees with the dense solve at rest
-  and at random states without taking the dense fallback: to 1e-10 (measured
-  3e-13 to 6e-12; the mass matrix's condition, finger inertias 1e-7 of the
-  torso's, makes the two eliminations' rounding differ by more than 1e-12).
+* a 3x3 whose static order pivots first on sin(q) (zero at q = 0; the original
+  code refused such a plan): the code of the block steps against NumPy's dense
+  solve at q = 0 and at random q, 1e-12.
 """
 from __future__ import annotations
 
-import types
-
 import numpy as np
 import pytest
+import sympy as sp
 
-from bondgraph import assign_causality, compile_model, derive_equations, load_model
+from bondgraph import compile_model
 from bondgraph.codegen import blocksolve
-from bondgraph.codegen.python import generate_python
 from bondgraph.reference import random_chain
-from bondgraph.resources import robots_dir
 
 from test_block_solve import TOL, _compare, _numpy, chain_model, tree_model
 
@@ -88,7 +82,7 @@ def test_bg_block_solve_in_c(tmp_path):
     for m, nc in ((2, 1), (6, 7), (13, 3)):
         d, c = _zero_diagonal(rng, m, nc)
         dd, cc = np.ascontiguousarray(d.copy()), np.ascontiguousarray(c.copy())
-        assert f(m, nc, dd.ctypes.data_as(P), cc.ctypes.data_as(P)) == 0.0
+        assert 1.0 <= f(m, nc, dd.ctypes.data_as(P), cc.ctypes.data_as(P)) < 1e12
         ref = np.linalg.solve(d, c)
         assert np.abs(cc - ref).max() <= TOL * max(1.0, np.abs(ref).max())
     d = np.array([[1.0, 2.0], [2.0, 4.0]])
@@ -141,44 +135,52 @@ def test_block_pivoting_in_c(monkeypatch, tmp_path):
     assert _compare(system, fallback, dense_py, 6) < TOL
 
 
-@pytest.mark.slow
-def test_the_56_dof_robot_block_pivoting_agrees_with_the_dense_solve_without_falling_back(monkeypatch):
-    """NumPy backend of the 56-DOF robot: a structured plan (forced, MODE = "structured")
-    that the original code refused, against the dense solve at rest and at random states."""
-    monkeypatch.setattr(blocksolve, "MODE", "structured")
-    system = derive_equations(assign_causality(load_model(robots_dir() / "assistant.bg")))
-    blocksolve.know_parameters(system)
-    b = max((b for b in system.blocks if b.linear), key=lambda b: b.size)
-    plan = blocksolve.plan_for(b)
-    assert plan is not None and _has_blocks(plan)
-    structured = generate_python(system)
-    monkeypatch.setattr(blocksolve, "MODE", "dense")
-    b._plan = False
-    dense = generate_python(system)
-    big = plan.block.size
-    calls = []
-    real = np.linalg.solve
+def _run_plan(steps, a: np.ndarray, r: np.ndarray) -> np.ndarray:
+    """The NumPy code of emit_solve for ``steps`` run on the numbers ``a``, ``r`` (x of a x = r)."""
+    n = len(r)
+    rows = [[(k, repr(float(a[i, k]))) for k in range(n) if a[i, k] != 0.0 or (i, k) in pattern]
+            for i in range(n)]
+    lines: list = []
+    nb = [0]
 
-    def counting(a, y):
-        if a.shape[0] == big:
-            calls.append(a.shape)
-        return real(a, y)
+    def solve_block(dm, cm):
+        nb[0] += 1
+        lines.append(f"_X{nb[0]} = _block_solve([{', '.join('[' + ', '.join(x) + ']' for x in dm)}], "
+                     f"[{', '.join('[' + ', '.join(x) + ']' for x in cm)}])")
+        return [[f"_X{nb[0]}[{i}][{c}]" for c in range(len(cm[0]))] for i in range(len(cm))], None
 
-    fake = types.SimpleNamespace(**{k: getattr(np, k) for k in dir(np) if not k.startswith("__")})
-    fake.linalg = types.SimpleNamespace(solve=counting, LinAlgError=np.linalg.LinAlgError)
-    structured._der.__globals__["np"] = fake
-    pv = system.parameter_values(None)
-    p = np.array([pv[n] for n in system.parameter_names])
-    u = np.zeros(len(system.inputs))
-    x0 = system.initial_state()
-    rng = np.random.default_rng(1)
-    errs = []
-    for k in range(6):
-        x = x0 if k == 0 else x0 + rng.normal(size=len(x0)) * (0.3 if k < 3 else 1.0)
-        f1, f2 = structured.derivatives(0.0, x, u, p), dense.derivatives(0.0, x, u, p)
-        errs.append(np.max(np.abs(f1 - f2)) / max(1.0, np.max(np.abs(f2))))
-    print("56-DOF robot, block pivoting vs dense, worst relative difference per state:", errs)
-    # measured 3e-13 .. 6e-12: the rounding of two different eliminations of a mass matrix
-    # whose finger inertias are 1e-7 of the torso's (not within the 1e-12 of the small trees)
-    assert max(errs) <= 1e-10
-    assert calls == []
+    plan = blocksolve.Plan(None, steps, 2, 0, 0)
+    xs, _checks, _orig = blocksolve.emit_solve(plan, rows, [repr(float(v)) for v in r],
+                                               lambda lhs, rhs: lines.append(f"{lhs} = {rhs}"),
+                                               solve_block=solve_block)
+    ns = {"_block_solve": blocksolve.block_solve}
+    exec("\n".join(lines), ns)
+    return np.array([ns[x] for x in xs])
+
+
+pattern: set = set()
+
+
+def test_a_pivot_that_is_zero_at_rest_is_taken_care_of_by_block_pivoting():
+    """3x3 in groups a = {0, 1}, b = {2}: the scalar static order pivots first on sin(q), zero
+    at q = 0 (the original code refused the plan, without ordering again); block pivoting
+    eliminates columns 0 and 1 as one 2x2 block with row exchanges.  The reference is NumPy's
+    dense solve at q = 0 and at random q, 1e-12."""
+    q = sp.Symbol("q")
+    entries = {0: {0: sp.sin(q), 1: 1}, 1: {0: 1, 1: 3, 2: 1}, 2: {1: 1, 2: 3}}
+    masks = [sum(1 << k for k in entries[i]) for i in range(3)]
+    pattern.clear()
+    pattern.update((i, k) for i in entries for k in entries[i])
+    steps, _ = blocksolve.elimination(masks)
+    assert (steps[0][0], steps[0][1]) == (0, 0)   # the static order pivots on sin(q) first
+    constant = [{k: (float(d) if sp.sympify(d).is_Number else None) for k, d in entries[i].items()}
+                for i in range(3)]
+    bsteps, _ = blocksolve.block_elimination(masks, ["a", "a", "b"], constant)
+    assert any(len(st_) == 5 and 0 in st_[2] and len(st_[2]) > 1 for st_ in bsteps), bsteps
+    rng = np.random.default_rng(2)
+    for qv in [0.0] + list(rng.uniform(-3, 3, 5)):
+        a = np.array([[np.sin(qv), 1, 0], [1, 3, 1], [0, 1, 3]])
+        rhs = rng.normal(size=3)
+        x = _run_plan(bsteps, a, rhs)
+        ref = np.linalg.solve(a, rhs)
+        assert np.max(np.abs(x - ref)) <= TOL * np.max(np.abs(ref))

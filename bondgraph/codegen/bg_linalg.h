@@ -69,9 +69,11 @@ static inline int bg_scatter_lu_solve(int n, int m, const int *pos, const double
 
 /* A diagonal block of the structured solve (bondgraph/codegen/blocksolve.py,
  * block_elimination): C := D^-1 C in place by LU with partial pivoting, D m*m
- * and C m*nc row-major (D destroyed).  Returns 0.0, or HUGE_VAL when a pivot is
- * at most 1e-14 of D's largest entry or an entry is not finite (the generated
- * code then takes its dense fallback). */
+ * and C m*nc row-major (D destroyed).  Returns the ratio of D's largest entry to
+ * its smallest pivot (at least 1; the generated code checks it against its
+ * largest allowed multiplier), or HUGE_VAL when a pivot is at most 1e-14 of D's
+ * largest entry or an entry is not finite (the code then takes its dense
+ * fallback). */
 static inline double bg_block_solve(int m, int nc, double *D, double *C)
 {
     double scale = 0.0;
@@ -83,6 +85,7 @@ static inline double bg_block_solve(int m, int nc, double *D, double *C)
     for (int i = 0; i < m * nc; ++i)
         if (!(fabs(C[i]) < HUGE_VAL)) return HUGE_VAL;
     if (!(scale > 0.0) || scale == HUGE_VAL) return HUGE_VAL;
+    double least = HUGE_VAL;
     for (int k = 0; k < m; ++k) {
         int p = k;
         double big = fabs(D[k * m + k]);
@@ -91,6 +94,7 @@ static inline double bg_block_solve(int m, int nc, double *D, double *C)
             if (v > big) { big = v; p = i; }
         }
         if (!(big > 1e-14 * scale)) return HUGE_VAL;
+        if (big < least) least = big;
         if (p != k) {
             for (int j = k; j < m; ++j) {
                 double t = D[k * m + j]; D[k * m + j] = D[p * m + j]; D[p * m + j] = t;
@@ -116,7 +120,7 @@ static inline double bg_block_solve(int m, int nc, double *D, double *C)
             C[i * nc + j] = s * inv;
         }
     }
-    return 0.0;
+    return scale / least;
 }
 
 /* ------------------------------------------------------------------

@@ -1564,6 +1564,9 @@ PIVOTING = os.environ.get("BONDGRAPH_BLOCK_PIVOTING", "block")
 BLOCK_PIVOT = 1e-14
 #: an unmodified constant entry is a static pivot when its magnitude is within these bounds
 STATIC_PIVOT = (0.5, 2.0)
+#: the static substitutions before the group stages may couple two groups that were within this
+#: many coupling steps of a common group (1: siblings, a grandparent); no further
+FILL_REACH = 1
 
 
 def _is_block_step(step) -> bool:
@@ -1576,7 +1579,8 @@ def step_rows(step) -> list:
     return list(step[1]) if _is_block_step(step) else [step[0]]
 
 
-def block_elimination(res_masks: list[int], group: list, constant: list) -> tuple[list, int] | None:
+def block_elimination(res_masks: list[int], group: list, constant: list,
+                      at_point: list | None = None) -> tuple[list, int] | None:
     """Elimination by group, leaves to root: (steps, flops), or None (no forest, no matching).
 
     Per group, first the columns whose pivot (their matched row) is an unmodified constant
@@ -1586,12 +1590,12 @@ def block_elimination(res_masks: list[int], group: list, constant: list) -> tupl
     dense diagonal block, factored at run time with partial pivoting over its rows: a step
     ``("block", rows, cols, below, right)``; the Schur complement goes onto ``below`` x
     ``right``.  ``constant[i]`` maps the columns of row i to their value where the entry is a
-    number (None otherwise).
+    number (None otherwise).  ``at_point`` (:func:`_point_rows`: the values at the initial
+    point, None where unknown) is replayed alongside: a diagonal block singular there keeps
+    only a nonsingular part (greedy, by rank), and the rest of its rows and columns go on to
+    the next group's block.
     """
     n = len(res_masks)
-    order = group_order(res_masks, group)
-    if order is None:
-        order = _min_degree_groups(res_masks, group)
     rows = {i: set(_bits(m)) for i, m in enumerate(res_masks)}
     if all(i in rows[i] for i in range(n)):
         row_of = list(range(n))
@@ -1610,57 +1614,138 @@ def block_elimination(res_masks: list[int], group: list, constant: list) -> tupl
     for i, cs in rows.items():
         for k in cs:
             cols[k].add(i)
-    rank = {g: r for r, g in enumerate(order)}
-    stages = [set() for _ in order]
-    for k in range(n):
-        stages[rank[group[k]]].add(k)
-    modified: set = set()
+    # the entries' values where they are known when the code is generated (constants, and
+    # what scalar steps on constant pivots make of them); absent: structural zero; None: unknown
+    value: dict = {(i, k): v for i, r in enumerate(constant) for k, v in r.items()}
+    pv: dict = {(i, k): v for i, r in enumerate(at_point) for k, v in r.items()} if at_point else None
     lo, hi = STATIC_PIVOT
 
     def static_ok(k):
-        p = row_of[k]
-        if (p, k) in modified:
-            return False
-        v = constant[p].get(k)
+        v = value.get((row_of[k], k), 0.0)
         return v is not None and lo <= abs(v) <= hi
 
     steps, flops = [], 0
-    for stage in stages:
+    coupled = {(group[i], group[k]) for i, cs in rows.items() for k in cs}
+    for _ in range(FILL_REACH):
+        nbr: dict = {}
+        for a, c in coupled:
+            nbr.setdefault(a, set()).add(c)
+            nbr.setdefault(c, set()).add(a)
+        coupled = coupled | {(a, c) for x in nbr for a in nbr[x] for c in nbr[x]}
+
+    def scalar_step(k):
+        nonlocal flops
+        p = row_of[k]
+        below = sorted(cols[k] - {p})
+        right = sorted(rows[p] - {k})
+        vp = value[(p, k)]
+        for i in below:
+            ri = rows[i]
+            ri.discard(k)
+            a = value.get((i, k), 0.0)
+            mult = None if a is None else a / vp
+            for j in right:
+                u, w = value.get((p, j), 0.0), value.get((i, j), 0.0)
+                value[(i, j)] = None if mult is None or u is None or w is None else w - mult * u
+                if pv is not None:
+                    pa, pp = pv.get((i, k), 0.0), pv.get((p, k), 0.0)
+                    pu, pw = pv.get((p, j), 0.0), pv.get((i, j), 0.0)
+                    pv[(i, j)] = None if None in (pa, pp, pu, pw) or pp == 0.0 else pw - pa / pp * pu
+                if j not in ri:
+                    ri.add(j)
+                    cols[j].add(i)
+        for j in right:
+            cols[j].discard(p)
+        del rows[p]
+        del cols[k]
+        steps.append((p, k, below, right))
+        flops += len(below) * (2 * len(right) + 3) + 2 * len(right) + 1
+
+    # 1. the static substitutions of every group first (before the neighbours' Schur
+    # complements modify their pivots), where they couple no two groups that were not coupled
+    left = set(range(n))
+    while True:
+        cand = sorted((((len(cols[c]) - 1) * (len(rows[row_of[c]]) - 1), c) for c in left if static_ok(c)))
+        done = False
+        for _mk, k in cand:
+            p = row_of[k]
+            if all((group[i], group[j]) in coupled for i in cols[k] if i != p for j in rows[p] if j != k):
+                left.discard(k)
+                scalar_step(k)
+                done = True
+                break
+        if not done:
+            break
+    # 2. group by group, leaves to root over what is left
+    masks = [0] * n
+    for i, cs in rows.items():
+        for k in cs:
+            masks[i] |= 1 << k
+    rest = sorted(left)
+    sub_group = [group[k] for k in rest]
+    pos = {k: x for x, k in enumerate(rest)}
+    sub_masks = [0] * len(rest)
+    for k in rest:
+        for j in rows[row_of[k]]:
+            sub_masks[pos[k]] |= 1 << pos[j]
+    order = group_order(sub_masks, sub_group) if rest else []
+    if order is None:
+        order = _min_degree_groups(sub_masks, sub_group)
+    rank = {g: r for r, g in enumerate(order)}
+    stages = [set() for _ in order]
+    for k in rest:
+        stages[rank[group[k]]].add(k)
+    carried: list = [set() for _ in stages]  # rows handed on to each stage
+    for si, stage in enumerate(stages):
+        carry_rows = carried[si]
         while True:
-            cand = [k for k in stage if static_ok(k)]
+            cand = [k for k in stage if row_of[k] in rows and static_ok(k)]
             if not cand:
                 break
             k = min(cand, key=lambda c: ((len(cols[c]) - 1) * (len(rows[row_of[c]]) - 1), c))
             stage.discard(k)
-            p = row_of[k]
-            below = sorted(cols[k] - {p})
-            right = sorted(rows[p] - {k})
-            for i in below:
-                ri = rows[i]
-                ri.discard(k)
-                for j in right:
-                    modified.add((i, j))
-                    if j not in ri:
-                        ri.add(j)
-                        cols[j].add(i)
-            for j in right:
-                cols[j].discard(p)
-            del rows[p]
-            del cols[k]
-            steps.append((p, k, below, right))
-            flops += len(below) * (2 * len(right) + 3) + 2 * len(right) + 1
-        if not stage:
+            scalar_step(k)
+        pool = sorted({row_of[k] for k in stage if row_of[k] in rows} | carry_rows)
+        if not stage and not pool:
             continue
-        ks = sorted(stage)
-        ps = [row_of[k] for k in ks]
+        # the diagonal block: a matching of the pool's rows to the stage's columns over the
+        # entries not known to be zero; what it leaves goes on to the next stage
+        bg = nx.Graph()
+        bg.add_nodes_from(("r", i) for i in pool)
+        bg.add_nodes_from(("c", k) for k in stage)
+        for i in pool:
+            bg.add_edges_from((("r", i), ("c", k)) for k in rows[i] if k in stage and value.get((i, k)) != 0.0)
+        match = nx.bipartite.maximum_matching(bg, top_nodes=[("r", i) for i in pool])
+        ks = sorted(k for k in stage if ("c", k) in match)
+        ps = [match[("c", k)][1] for k in ks]
+        if pv is not None and ks:
+            ks, ps = _regular_part(pv, ks, sorted(set(pool)))
         pset, kset = set(ps), set(ks)
+        carry_rows = set(pool) - pset
+        leftover = stage - kset
+        if leftover or carry_rows:
+            if si + 1 == len(stages):
+                return None  # singular where it is known
+            # each to the first later group whose rows (for a column) or columns (for a row)
+            # it couples with, else to the next
+            for k in leftover:
+                later = [rank[group[i]] for i in cols[k] if i not in pset and rank[group[i]] > si]
+                stages[min(later, default=si + 1)].add(k)
+            for i in carry_rows:
+                later = [rank[group[j]] for j in rows[i] if j not in kset and rank[group[j]] > si]
+                carried[min(later, default=si + 1)].add(i)
+        if not ks:
+            stage.clear()
+            continue
         below = sorted(set().union(*(cols[k] for k in ks)) - pset)
         right = sorted(set().union(*(rows[p] for p in ps)) - kset)
+        if pv is not None:
+            _replay_block(pv, ps, ks, below, right)
         for i in below:
             ri = rows[i]
             ri -= kset
             for j in right:
-                modified.add((i, j))
+                value[(i, j)] = None
                 if j not in ri:
                     ri.add(j)
                     cols[j].add(i)
@@ -1677,6 +1762,67 @@ def block_elimination(res_masks: list[int], group: list, constant: list) -> tupl
         flops += 2 * (2 * m ** 3 // 3) + 2 * m * m * nc + 2 * len(below) * m * nc + 2 * m * len(right)
         steps.append(("block", ps, ks, below, right))
     return steps, flops
+
+
+def _regular_part(pv: dict, ks: list, pool: list) -> tuple[list, list]:
+    """Columns ``ks`` and rows of ``pool`` whose block is nonsingular at the point (greedy by
+    rank, 1e-13 of the block's largest entry; all of ``ks`` where a value is unknown)."""
+    import numpy as np
+
+    a = np.array([[pv.get((i, k), 0.0) if pv.get((i, k), 0.0) is not None else np.nan for k in ks]
+                  for i in pool])
+    if not np.isfinite(a).all():
+        # unknown values: the structural matching (rows as matched) is kept
+        return ks, _matched_rows(pv, ks, pool)
+    scale = max(float(np.abs(a).max()), 1e-300)
+    tol = 1e-13 * scale
+    cs, rs = [], []
+    for c in range(len(ks)):
+        trial = cs + [c]
+        if np.linalg.matrix_rank(a[:, trial], tol=tol) == len(trial):
+            cs = trial
+    for r in range(len(pool)):
+        trial = rs + [r]
+        if len(rs) < len(cs) and np.linalg.matrix_rank(a[np.ix_(trial, cs)], tol=tol) == len(trial):
+            rs = trial
+    if len(rs) < len(cs):  # the columns again, independent on those rows
+        sub = []
+        for c in cs:
+            trial = sub + [c]
+            if len(sub) < len(rs) and np.linalg.matrix_rank(a[np.ix_(rs, trial)], tol=tol) == len(trial):
+                sub = trial
+        cs = sub
+    return [ks[c] for c in cs], [pool[r] for r in rs]
+
+
+def _matched_rows(pv: dict, ks: list, pool: list) -> list:
+    bg = nx.Graph()
+    bg.add_nodes_from(("r", i) for i in pool)
+    for i in pool:
+        bg.add_edges_from((("r", i), ("c", k)) for k in ks if (i, k) in pv)
+    match = nx.bipartite.maximum_matching(bg, top_nodes=[("r", i) for i in pool])
+    return [match[("c", k)][1] for k in ks]
+
+
+def _replay_block(pv: dict, ps: list, ks: list, below: list, right: list) -> None:
+    """The point values of ``below`` x ``right`` after the block step (None where unknown)."""
+    import numpy as np
+
+    def get(i, k):
+        v = pv.get((i, k), 0.0)
+        return np.nan if v is None else v
+
+    d = np.array([[get(p, k) for k in ks] for p in ps])
+    c = np.array([[get(p, j) for j in right] for p in ps]).reshape(len(ps), len(right))
+    l = np.array([[get(i, k) for k in ks] for i in below]).reshape(len(below), len(ks))
+    try:
+        upd = l @ np.linalg.solve(d, c) if right and below else np.zeros((len(below), len(right)))
+    except np.linalg.LinAlgError:
+        upd = np.full((len(below), len(right)), np.nan)
+    for a, i in enumerate(below):
+        for bj, j in enumerate(right):
+            v = get(i, j) - upd[a, bj]
+            pv[(i, j)] = float(v) if np.isfinite(v) else None
 
 
 def _block_plan(b) -> Plan | None:
@@ -1697,7 +1843,9 @@ def _block_plan(b) -> Plan | None:
         blk, ngroups = local_block(b, size)
         if blk is None:
             continue
-        el = block_elimination(blk.res_masks, blk.groups, _point_rows(blk, None))
+        blk._point = getattr(b, "_point", None)
+        el = block_elimination(blk.res_masks, blk.groups, _point_rows(blk, None),
+                               _point_rows(blk) if blk._point is not None else None)
         if el is None:
             continue
         cost = _tangent_cost(blk) + el[1]
@@ -1745,8 +1893,9 @@ def block_solve(d: list, c: list) -> list:
     """``d^-1 c`` by LU with partial pivoting (the NumPy backend's diagonal blocks).
 
     Raises ZeroDivisionError when a pivot is at most :data:`BLOCK_PIVOT` of the block's
-    largest entry or an entry is not finite (the generated code then takes the dense
-    fallback), as ``bg_block_solve`` in bg_linalg.h.
+    largest entry, when that ratio exceeds :data:`MAX_MULTIPLIER`, or when an entry is not
+    finite (the generated code then takes the dense fallback), as ``bg_block_solve`` in
+    bg_linalg.h (which returns the ratio for the generated code to check).
     """
     import numpy as np
 
@@ -1758,7 +1907,7 @@ def block_solve(d: list, c: list) -> list:
         raise ZeroDivisionError("block")
     for k in range(m):
         p = k + int(np.argmax(np.abs(a[k:, k])))
-        if not abs(a[p, k]) > BLOCK_PIVOT * scale:
+        if not abs(a[p, k]) > BLOCK_PIVOT * scale or not scale / abs(a[p, k]) <= MAX_MULTIPLIER:
             raise ZeroDivisionError("block")
         if p != k:
             a[[k, p]] = a[[p, k]]
