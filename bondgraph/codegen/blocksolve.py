@@ -1562,6 +1562,9 @@ PIVOTING = os.environ.get("BONDGRAPH_BLOCK_PIVOTING", "block")
 #: a diagonal block whose largest pivot is below this of its largest entry sends the whole block
 #: to the dense fallback (as bg_lu_solve)
 BLOCK_PIVOT = 1e-14
+#: a block plan whose diagonal block has, at the initial point, a ratio of largest entry to
+#: smallest pivot above this is refused (the block keeps the dense solve)
+SAFE_RATIO = 1e8
 #: an unmodified constant entry is a static pivot when its magnitude is within these bounds
 STATIC_PIVOT = (0.5, 2.0)
 #: the static substitutions before the group stages may couple two groups that were within this
@@ -1696,6 +1699,9 @@ def block_elimination(res_masks: list[int], group: list, constant: list,
     for k in rest:
         stages[rank[group[k]]].add(k)
     carried: list = [set() for _ in stages]  # rows handed on to each stage
+    rows_of_group: dict = {}
+    for k in rest:
+        rows_of_group.setdefault(group[row_of[k]], []).append(row_of[k])
     for si, stage in enumerate(stages):
         carry_rows = carried[si]
         while True:
@@ -1705,7 +1711,7 @@ def block_elimination(res_masks: list[int], group: list, constant: list,
             k = min(cand, key=lambda c: ((len(cols[c]) - 1) * (len(rows[row_of[c]]) - 1), c))
             stage.discard(k)
             scalar_step(k)
-        pool = sorted({row_of[k] for k in stage if row_of[k] in rows} | carry_rows)
+        pool = sorted({i for i in rows_of_group.get(order[si], ()) if i in rows} | {i for i in carry_rows if i in rows})
         if not stage and not pool:
             continue
         # the diagonal block: a matching of the pool's rows to the stage's columns over the
@@ -1739,8 +1745,8 @@ def block_elimination(res_masks: list[int], group: list, constant: list,
             continue
         below = sorted(set().union(*(cols[k] for k in ks)) - pset)
         right = sorted(set().union(*(rows[p] for p in ps)) - kset)
-        if pv is not None:
-            _replay_block(pv, ps, ks, below, right)
+        if pv is not None and not _replay_block(pv, ps, ks, below, right):
+            return None  # ill-conditioned at the initial point: the block keeps the dense solve
         for i in below:
             ri = rows[i]
             ri -= kset
@@ -1766,7 +1772,7 @@ def block_elimination(res_masks: list[int], group: list, constant: list,
 
 def _regular_part(pv: dict, ks: list, pool: list) -> tuple[list, list]:
     """Columns ``ks`` and rows of ``pool`` whose block is nonsingular at the point (greedy by
-    rank, 1e-13 of the block's largest entry; all of ``ks`` where a value is unknown)."""
+    rank, 1e-10 of the equilibrated block; all of ``ks`` where a value is unknown)."""
     import numpy as np
 
     a = np.array([[pv.get((i, k), 0.0) if pv.get((i, k), 0.0) is not None else np.nan for k in ks]
@@ -1774,8 +1780,14 @@ def _regular_part(pv: dict, ks: list, pool: list) -> tuple[list, list]:
     if not np.isfinite(a).all():
         # unknown values: the structural matching (rows as matched) is kept
         return ks, _matched_rows(pv, ks, pool)
-    scale = max(float(np.abs(a).max()), 1e-300)
-    tol = 1e-13 * scale
+    # equilibrated (rows, then columns, by their largest entry): a finger's articulated inertia
+    # of 1e-7 next to a torso's of 1 is not a rank deficiency; an exact cancellation is
+    for _ in range(2):
+        r = np.abs(a).max(axis=1, keepdims=True)
+        a = a / np.where(r > 0, r, 1.0)
+        c = np.abs(a).max(axis=0, keepdims=True)
+        a = a / np.where(c > 0, c, 1.0)
+    tol = 1e-10
     cs, rs = [], []
     for c in range(len(ks)):
         trial = cs + [c]
@@ -1804,8 +1816,10 @@ def _matched_rows(pv: dict, ks: list, pool: list) -> list:
     return [match[("c", k)][1] for k in ks]
 
 
-def _replay_block(pv: dict, ps: list, ks: list, below: list, right: list) -> None:
-    """The point values of ``below`` x ``right`` after the block step (None where unknown)."""
+def _replay_block(pv: dict, ps: list, ks: list, below: list, right: list) -> bool:
+    """The point values of ``below`` x ``right`` after the block step (None where unknown);
+    False when the block's pivot ratio there (as ``bg_block_solve`` returns it) exceeds
+    :data:`SAFE_RATIO`."""
     import numpy as np
 
     def get(i, k):
@@ -1813,6 +1827,20 @@ def _replay_block(pv: dict, ps: list, ks: list, below: list, right: list) -> Non
         return np.nan if v is None else v
 
     d = np.array([[get(p, k) for k in ks] for p in ps])
+    if np.isfinite(d).all():
+        try:
+            block_solve(d.tolist(), [[1.0]] * len(ks))
+            a = d.copy()
+            least, scale = np.inf, np.abs(a).max()
+            for k in range(len(ks)):
+                p = k + int(np.argmax(np.abs(a[k:, k])))
+                a[[k, p]] = a[[p, k]]
+                least = min(least, abs(a[k, k]))
+                a[k + 1:, k:] -= np.outer(a[k + 1:, k] / a[k, k], a[k, k:])
+            if scale / least > SAFE_RATIO:
+                return False
+        except ZeroDivisionError:
+            return False
     c = np.array([[get(p, j) for j in right] for p in ps]).reshape(len(ps), len(right))
     l = np.array([[get(i, k) for k in ks] for i in below]).reshape(len(below), len(ks))
     try:
@@ -1823,6 +1851,7 @@ def _replay_block(pv: dict, ps: list, ks: list, below: list, right: list) -> Non
         for bj, j in enumerate(right):
             v = get(i, j) - upd[a, bj]
             pv[(i, j)] = float(v) if np.isfinite(v) else None
+    return True
 
 
 def _block_plan(b) -> Plan | None:
