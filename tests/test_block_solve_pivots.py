@@ -55,8 +55,8 @@ def _replay(a: np.ndarray, r: np.ndarray, steps: list) -> tuple[np.ndarray, np.n
 
 @pytest.fixture(autouse=True)
 def static_pivots(monkeypatch):
-    """This file tests the scalar static order (the default is the block pivoting of
-    tests/test_block_solve_blocks.py)."""
+    """This file tests the scalar static order (the default; the block pivoting is tested
+    in tests/test_block_solve_blocks.py)."""
     monkeypatch.setattr(blocksolve, "PIVOTING", "static")
 
 

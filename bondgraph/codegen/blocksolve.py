@@ -29,6 +29,23 @@ Here the same block is torn again *locally*:
    static order), the same matrix is solved by dense LU with partial pivoting
    instead, so no nonsingular block is refused.
 
+Block pivoting (:data:`PIVOTING` = "block", not the default; issue 9): a static
+scalar order cannot be numerically safe in general (the 56-DOF robot's pivots
+vanish at rest).  :func:`block_elimination` keeps static only the pivots that
+are constants of magnitude about 1 (substitutions by equations of coefficient
++-1, as the tearing does; first for every group, then inside each group's
+stage), and eliminates each group's other tears together as one small dense
+diagonal block, factored at run time with partial pivoting (``bg_block_solve``
+in bg_linalg.h, :func:`block_solve` in NumPy), its Schur complement going onto
+the neighbouring groups' tears, groups leaves to root (minimum degree where
+their coupling graph is not a forest).  The elimination is replayed at the
+initial point: a block singular there keeps its regular part and hands the
+rest on; a plan with a block whose pivot ratio there exceeds
+:data:`SAFE_RATIO` is refused (the 56-DOF robot: the dense solve is kept).
+``PIVOTING = "static"`` (the default, environment variable
+``BONDGRAPH_BLOCK_PIVOTING``) is the scalar order of :func:`elimination` with
+:func:`_safe_order`, as before.
+
 The solution is the exact solution of the same affine equations (no element
 is added), so only rounding differs from the dense solve.  The structured
 form is used only when its estimated cost (tangent terms plus elimination
@@ -1557,8 +1574,11 @@ def emit_c(em, plan: Plan, original, ind: str, singular: int, nan: int, live=Non
 # ------------------------------------------------------------------ block pivoting
 #: "block": each group's pivots that are not safe by construction are eliminated together as one
 #: small dense block with run-time partial pivoting (:func:`block_elimination`); "static": the
-#: scalar static order of :func:`elimination` (with :func:`_safe_order`), as before
-PIVOTING = os.environ.get("BONDGRAPH_BLOCK_PIVOTING", "block")
+#: scalar static order of :func:`elimination` (with :func:`_safe_order`), as before.  The default
+#: stays "static": block pivoting measured slower (chain N = 64: 181 us per call against 86,
+#: mobile_manipulator_hands 157 against 110) and still refuses the 56-DOF robot (a diagonal
+#: block ill-conditioned at rest), see docs/benchmarks.md "Block pivoting (issue 9)"
+PIVOTING = os.environ.get("BONDGRAPH_BLOCK_PIVOTING", "static")
 #: a diagonal block whose largest pivot is below this of its largest entry sends the whole block
 #: to the dense fallback (as bg_lu_solve)
 BLOCK_PIVOT = 1e-14
