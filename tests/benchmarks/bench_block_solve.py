@@ -1,6 +1,7 @@
 """Benchmark of the structured block solve (issue 9): RHS per call, dense vs structured.
 
 Run:  python tests/benchmarks/bench_block_solve.py [--sizes 4 8 16 32 64] [--dense-max 32]
+      [--pivoting static|block]
 
 The chains are those of ``bench_scale.py`` (N identical 3D links with full
 inertia tensors and off-axis COMs, torque-driven).  For each N the same
@@ -55,7 +56,13 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[4, 8, 16, 32, 64])
     ap.add_argument("--dense-max", type=int, default=32)
+    ap.add_argument("--pivoting", choices=["static", "block"], default=None,
+                    help="the structured solve's pivoting (blocksolve.PIVOTING; default: its default)")
     args = ap.parse_args()
+    if args.pivoting:
+        from bondgraph.codegen import blocksolve
+
+        blocksolve.PIVOTING = args.pivoting
     from bondgraph.causality import assign_causality
     from bondgraph.equations import derive_equations
 
