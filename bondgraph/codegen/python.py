@@ -83,8 +83,8 @@ def _step(a, h0):
 
 def namespace() -> dict:
     """The globals of generated Python: math functions and the helpers the printer uses."""
-    ns: dict = {"np": np, "math": math, "_Singular": _Singular, "_block_solve": blocksolve.block_solve, "_NoConvergence": _NoConvergence,
-                "_sign": _sign, "_step": _step, "Abs": abs}
+    ns: dict = {"np": np, "math": math, "_Singular": _Singular, "_NoConvergence": _NoConvergence,
+                "_sign": _sign, "_step": _step, "Abs": abs, "_block_solve": blocksolve.block_solve}
     for name in ("sin", "cos", "tan", "exp", "log", "sqrt", "atan2", "asin", "acos", "atan",
                  "sinh", "cosh", "tanh", "floor", "ceil", "copysign", "pi", "e", "fabs"):
         ns[name] = getattr(math, name)
