@@ -29,6 +29,23 @@ Here the same block is torn again *locally*:
    static order), the same matrix is solved by dense LU with partial pivoting
    instead, so no nonsingular block is refused.
 
+Block pivoting (:data:`PIVOTING` = "block", not the default; issue 9): a static
+scalar order cannot be numerically safe in general (the 56-DOF robot's pivots
+vanish at rest).  :func:`block_elimination` keeps static only the pivots that
+are constants of magnitude about 1 (substitutions by equations of coefficient
++-1, as the tearing does; first for every group, then inside each group's
+stage), and eliminates each group's other tears together as one small dense
+diagonal block, factored at run time with partial pivoting (``bg_block_solve``
+in bg_linalg.h, :func:`block_solve` in NumPy), its Schur complement going onto
+the neighbouring groups' tears, groups leaves to root (minimum degree where
+their coupling graph is not a forest).  The elimination is replayed at the
+initial point: a block singular there keeps its regular part and hands the
+rest on; a plan with a block whose pivot ratio there exceeds
+:data:`SAFE_RATIO` is refused (the 56-DOF robot: the dense solve is kept).
+``PIVOTING = "static"`` (the default, environment variable
+``BONDGRAPH_BLOCK_PIVOTING``) is the scalar order of :func:`elimination` with
+:func:`_safe_order`, as before.
+
 The solution is the exact solution of the same affine equations (no element
 is added), so only rounding differs from the dense solve.  The structured
 form is used only when its estimated cost (tangent terms plus elimination
@@ -753,6 +770,8 @@ def _plan(b) -> Plan | None:
             best = (cost, size)
     if best is None:
         return None
+    if PIVOTING == "block":
+        return _block_plan(b)
     blk, ngroups = local_block(b, best[1])
     if blk is None:
         return None
@@ -767,6 +786,17 @@ def _plan(b) -> Plan | None:
     if MODE != "structured" and not cost < GAIN * dense:
         return None
     blk._point = getattr(b, "_point", None)
+    if PIVOTING == "block":
+        el = block_elimination(blk.res_masks, blk.groups, _point_rows(blk, None))
+        if el is None:
+            return None
+        steps, flops = el
+        cost = _tangent_cost(blk) + flops
+        if MODE != "structured" and not cost < GAIN * dense:
+            return None
+        plan = Plan(blk, steps, ngroups, cost, dense)
+        plan.cluster = best[1]
+        return plan
     el = _safe_order(blk, steps, flops)
     if el is None:
         return None
@@ -821,9 +851,12 @@ def _safe_order(blk, steps: list, flops: int) -> tuple[list, int] | None:
     return None
 
 
-def _point_rows(blk) -> list:
-    """The Newton matrix at the initial point: per residual {column: value, or None if unknown}."""
-    point = getattr(blk, "_point", None)
+def _point_rows(blk, point=False) -> list:
+    """The Newton matrix at the initial point: per residual {column: value, or None if unknown}.
+
+    With ``point=None`` only numbers are known: the entries that are constants."""
+    if point is False:
+        point = getattr(blk, "_point", None)
     index = {tv: k for k, tv in enumerate(blk.tears)}
     cache: dict = {}
 
@@ -926,7 +959,7 @@ def _unsafe_pivots(blk, steps, rows: list | None = None) -> list:
 _NUMBER = re.compile(r"\d+(?:\.\d*)?(?:e[-+]?\d+)?")
 _NAME = re.compile(r"[A-Za-z_]\w*(?:\[\d+\])?")
 def emit_solve(plan: Plan, rows: list, res: list[str], emit, prefix: str = "_",
-               entry=None) -> tuple[list[str], list[str], dict]:
+               entry=None, solve_block=None) -> tuple[list[str], list[str], dict]:
     """Straight-line sparse LU of the Newton matrix of ``plan.block``.
 
     ``rows[i]`` are the (column, expression) entries of row i (from
@@ -938,6 +971,10 @@ def emit_solve(plan: Plan, rows: list, res: list[str], emit, prefix: str = "_",
     ``{(row, col): name}`` (for the dense fallback).  Locals are named
     ``<prefix><kind><count>``; ``entry(lhs, rhs)``, when given, writes the
     matrix entries instead of ``emit`` (the C backend also stores them).
+    A block step (:func:`block_elimination`) calls ``solve_block(D, C)`` with the texts of
+    its diagonal block and of its right-hand columns (the right columns, then the
+    right-hand side), which returns the texts of ``D^-1 C`` and the name of a value to check
+    (or None).
     """
     cur: dict = {}
     count = [0]
@@ -963,7 +1000,31 @@ def emit_solve(plan: Plan, rows: list, res: list[str], emit, prefix: str = "_",
     b = {i: res[i] for i in range(len(rows))}
     inv: dict = {}
     checks: list[str] = []
-    for p, k, below, right in plan.steps:
+    blocks: dict = {}  # block step index -> (its solution X by row, the right columns)
+    for si, step in enumerate(plan.steps):
+        if _is_block_step(step):
+            _tag, ps, ks, below, right = step
+            dm = [[cur.get((p, k), "0.0") for k in ks] for p in ps]
+            cm = [[cur.get((p, j), "0.0") for j in right] + [b[p]] for p in ps]
+            xm, check = solve_block(dm, cm)
+            if check is not None:
+                checks.append(check)
+            blocks[si] = xm
+            nr = len(right)
+            for i in below:
+                a_ik = [(c, cur[(i, k)]) for c, k in enumerate(ks) if (i, k) in cur]
+                for jj, j in enumerate(right):
+                    prods = " + ".join(f"{a}*{xm[c][jj]}" for c, a in a_ik)
+                    old = cur.get((i, j))
+                    nm = new("u")
+                    emit(nm, f"{old} - ({prods})" if old is not None else f"-({prods})")
+                    cur[(i, j)] = nm
+                prods = " + ".join(f"{a}*{xm[c][nr]}" for c, a in a_ik)
+                nm = new("b")
+                emit(nm, f"{b[i]} - ({prods})")
+                b[i] = nm
+            continue
+        p, k, below, right = step
         piv = cur.get((p, k))
         if piv is None:
             piv = "0.0"
@@ -1001,7 +1062,19 @@ def emit_solve(plan: Plan, rows: list, res: list[str], emit, prefix: str = "_",
         if inv[k] is not None and not checked:  # the pivot's inverse is not in a checked multiplier
             checks.append(inv[k])
     x: dict = {}
-    for p, k, below, right in reversed(plan.steps):
+    for si in reversed(range(len(plan.steps))):
+        step = plan.steps[si]
+        if _is_block_step(step):
+            _tag, ps, ks, below, right = step
+            xm = blocks[si]
+            nr = len(right)
+            for c, k in enumerate(ks):
+                s = xm[c][nr] + "".join(f" - {xm[c][jj]}*{x[j]}" for jj, j in enumerate(right))
+                nm = new("x")
+                emit(nm, s)
+                x[k] = nm
+            continue
+        p, k, below, right = step
         terms = [b[p]]
         for j in right:
             a_kj = cur.get((p, j))
@@ -1045,7 +1118,17 @@ def emit_python(plan: Plan, original, nm, lines: list[str], indent: str) -> None
     rows = emit_tangents(b, nm.expr, lambda lhs, rhs: lines.append(f"{indent}{lhs} = {rhs}"))
     ii = indent + "    "
     lines.append(f"{indent}try:")
-    xs, checks, orig = emit_solve(plan, rows, res, lambda lhs, rhs: lines.append(f"{ii}{lhs} = {rhs}"))
+    nb = [0]
+
+    def solve_block(dm, cm):
+        nb[0] += 1
+        name = f"_X{nb[0]}"
+        lines.append(f"{ii}{name} = _block_solve([{', '.join('[' + ', '.join(r) + ']' for r in dm)}], "
+                     f"[{', '.join('[' + ', '.join(r) + ']' for r in cm)}])")
+        return [[f"{name}[{r}][{c}]" for c in range(len(cm[0]))] for r in range(len(cm))], None
+
+    xs, checks, orig = emit_solve(plan, rows, res, lambda lhs, rhs: lines.append(f"{ii}{lhs} = {rhs}"),
+                                  solve_block=solve_block)
     lines.append(f"{ii}_ok = True")
     lines.extend(ii + s for s in _check_lines(checks, "py", "_ok"))
     lines.append(f"{indent}except ZeroDivisionError:")
@@ -1186,7 +1269,12 @@ def work_need(plan: Plan) -> int:
     """Doubles of ``work`` (from its first free offset) that :func:`emit_c` uses for ``plan``."""
     n = plan.block.size
     entries = sum(bin(m).count("1") for m in plan.block.res_masks)
-    return entries + n + (n * n if n <= MAX_FALLBACK else 0)
+    return entries + n + (n * n if n <= MAX_FALLBACK else 0) + _scratch(plan)
+
+
+def _scratch(plan: Plan) -> int:
+    """Doubles of ``work`` for the diagonal blocks and right-hand columns of the block steps."""
+    return sum(len(s[1]) * (len(s[1]) + len(s[4]) + 1) for s in plan.steps if _is_block_step(s))
 
 
 _DEFINES = re.compile(r"\s*const double (\w+) = ")
@@ -1394,9 +1482,28 @@ def emit_c(em, plan: Plan, original, ind: str, singular: int, nan: int, live=Non
         stored.append(slot)
         return slot
 
-    xs, checks, orig = emit_solve(plan, rows, res, define, P, entry)
+    so = [jo + (n * n if n <= MAX_FALLBACK else 0)]
+
+    def solve_block(dm, cm):
+        # D and C stored in work, D^-1 C in place of C by bg_block_solve (partial pivoting);
+        # the comments name what the call reads and, in its readers, the call (for _schedule)
+        m, nc = len(dm), len(cm[0])
+        o, oc = so[0], so[0] + m * m
+        so[0] += m * (m + nc)
+        for r in range(m):
+            for c in range(m):
+                L.append(f"{ind}work[{o + r * m + c}] = {dm[r][c]};")
+        for r in range(m):
+            for c in range(nc):
+                L.append(f"{ind}work[{oc + r * nc + c}] = {cm[r][c]};")
+        name = f"{P}bs{len(L)}"
+        slots = " ".join(f"work[{x}]" for x in range(o, oc + m * nc))
+        define(name, f"bg_block_solve({m}, {nc}, work + {o}, work + {oc}) /* {slots} */")
+        return [[f"work[{oc + r * nc + c}] /* {name} */" for c in range(nc)] for r in range(m)], name
+
+    xs, checks, orig = emit_solve(plan, rows, res, define, P, entry, solve_block)
     # the entries in the order of the elimination's pivot rows (group by group)
-    rank = {p: r for r, (p, _k, _b, _r) in enumerate(plan.steps)}
+    rank = {p: r for r, p in enumerate(p for st in plan.steps for p in step_rows(st))}
     row_of = {c: i for (i, _k), c in orig.items()}
     L[start:start + len(stored)] = sorted(L[start:start + len(stored)],
                                           key=lambda x: rank[row_of[x.split(" = ", 1)[0].strip()]])
@@ -1462,3 +1569,402 @@ def emit_c(em, plan: Plan, original, ind: str, singular: int, nan: int, live=Non
             define(second[old], _AGAIN.sub(again, text))
     tally("inner, again", start)
     em.lines.extend(_schedule(L, sections, bundle))
+
+
+# ------------------------------------------------------------------ block pivoting
+#: "block": each group's pivots that are not safe by construction are eliminated together as one
+#: small dense block with run-time partial pivoting (:func:`block_elimination`); "static": the
+#: scalar static order of :func:`elimination` (with :func:`_safe_order`), as before.  The default
+#: stays "static": block pivoting measured slower (chain N = 64: 181 us per call against 86,
+#: mobile_manipulator_hands 157 against 110) and still refuses the 56-DOF robot (a diagonal
+#: block ill-conditioned at rest), see docs/benchmarks.md "Block pivoting (issue 9)"
+PIVOTING = os.environ.get("BONDGRAPH_BLOCK_PIVOTING", "static")
+#: a diagonal block whose largest pivot is below this of its largest entry sends the whole block
+#: to the dense fallback (as bg_lu_solve)
+BLOCK_PIVOT = 1e-14
+#: a block plan whose diagonal block has, at the initial point, a ratio of largest entry to
+#: smallest pivot above this is refused (the block keeps the dense solve)
+SAFE_RATIO = 1e8
+#: an unmodified constant entry is a static pivot when its magnitude is within these bounds
+STATIC_PIVOT = (0.5, 2.0)
+#: the static substitutions before the group stages may couple two groups that were within this
+#: many coupling steps of a common group (1: siblings, a grandparent); no further
+FILL_REACH = 1
+
+
+def _is_block_step(step) -> bool:
+    return len(step) == 5
+
+
+def step_rows(step) -> list:
+    """The pivot rows of one elimination step (scalar ``(p, k, below, right)`` or block
+    ``("block", rows, cols, below, right)``)."""
+    return list(step[1]) if _is_block_step(step) else [step[0]]
+
+
+def block_elimination(res_masks: list[int], group: list, constant: list,
+                      at_point: list | None = None) -> tuple[list, int] | None:
+    """Elimination by group, leaves to root: (steps, flops), or None (no forest, no matching).
+
+    Per group, first the columns whose pivot (their matched row) is an unmodified constant
+    entry of magnitude within :data:`STATIC_PIVOT` (a substitution by an equation of
+    coefficient +-1, as the tearing itself does), one by one in Markowitz order: scalar steps
+    ``(p, k, below, right)``.  Then the group's other columns and their matched rows as one
+    dense diagonal block, factored at run time with partial pivoting over its rows: a step
+    ``("block", rows, cols, below, right)``; the Schur complement goes onto ``below`` x
+    ``right``.  ``constant[i]`` maps the columns of row i to their value where the entry is a
+    number (None otherwise).  ``at_point`` (:func:`_point_rows`: the values at the initial
+    point, None where unknown) is replayed alongside: a diagonal block singular there keeps
+    only a nonsingular part (greedy, by rank), and the rest of its rows and columns go on to
+    the next group's block.
+    """
+    n = len(res_masks)
+    rows = {i: set(_bits(m)) for i, m in enumerate(res_masks)}
+    if all(i in rows[i] for i in range(n)):
+        row_of = list(range(n))
+    else:
+        bg = nx.Graph()
+        left = list(range(n))
+        bg.add_nodes_from(left)
+        bg.add_nodes_from(range(n, 2 * n))
+        for i, cs in rows.items():
+            bg.add_edges_from((i, n + k) for k in cs)
+        match = nx.bipartite.maximum_matching(bg, top_nodes=left)
+        if sum(1 for k in range(n) if n + k in match) < n:
+            return None
+        row_of = [match[n + k] for k in range(n)]
+    cols: dict = {k: set() for k in range(n)}
+    for i, cs in rows.items():
+        for k in cs:
+            cols[k].add(i)
+    # the entries' values where they are known when the code is generated (constants, and
+    # what scalar steps on constant pivots make of them); absent: structural zero; None: unknown
+    value: dict = {(i, k): v for i, r in enumerate(constant) for k, v in r.items()}
+    pv: dict = {(i, k): v for i, r in enumerate(at_point) for k, v in r.items()} if at_point else None
+    lo, hi = STATIC_PIVOT
+
+    def static_ok(k):
+        v = value.get((row_of[k], k), 0.0)
+        return v is not None and lo <= abs(v) <= hi
+
+    steps, flops = [], 0
+    coupled = {(group[i], group[k]) for i, cs in rows.items() for k in cs}
+    for _ in range(FILL_REACH):
+        nbr: dict = {}
+        for a, c in coupled:
+            nbr.setdefault(a, set()).add(c)
+            nbr.setdefault(c, set()).add(a)
+        coupled = coupled | {(a, c) for x in nbr for a in nbr[x] for c in nbr[x]}
+
+    def scalar_step(k):
+        nonlocal flops
+        p = row_of[k]
+        below = sorted(cols[k] - {p})
+        right = sorted(rows[p] - {k})
+        vp = value[(p, k)]
+        for i in below:
+            ri = rows[i]
+            ri.discard(k)
+            a = value.get((i, k), 0.0)
+            mult = None if a is None else a / vp
+            for j in right:
+                u, w = value.get((p, j), 0.0), value.get((i, j), 0.0)
+                value[(i, j)] = None if mult is None or u is None or w is None else w - mult * u
+                if pv is not None:
+                    pa, pp = pv.get((i, k), 0.0), pv.get((p, k), 0.0)
+                    pu, pw = pv.get((p, j), 0.0), pv.get((i, j), 0.0)
+                    pv[(i, j)] = None if None in (pa, pp, pu, pw) or pp == 0.0 else pw - pa / pp * pu
+                if j not in ri:
+                    ri.add(j)
+                    cols[j].add(i)
+        for j in right:
+            cols[j].discard(p)
+        del rows[p]
+        del cols[k]
+        steps.append((p, k, below, right))
+        flops += len(below) * (2 * len(right) + 3) + 2 * len(right) + 1
+
+    # 1. the static substitutions of every group first (before the neighbours' Schur
+    # complements modify their pivots), where they couple no two groups that were not coupled
+    left = set(range(n))
+    while True:
+        cand = sorted((((len(cols[c]) - 1) * (len(rows[row_of[c]]) - 1), c) for c in left if static_ok(c)))
+        done = False
+        for _mk, k in cand:
+            p = row_of[k]
+            if all((group[i], group[j]) in coupled for i in cols[k] if i != p for j in rows[p] if j != k):
+                left.discard(k)
+                scalar_step(k)
+                done = True
+                break
+        if not done:
+            break
+    # 2. group by group, leaves to root over what is left
+    masks = [0] * n
+    for i, cs in rows.items():
+        for k in cs:
+            masks[i] |= 1 << k
+    rest = sorted(left)
+    sub_group = [group[k] for k in rest]
+    pos = {k: x for x, k in enumerate(rest)}
+    sub_masks = [0] * len(rest)
+    for k in rest:
+        for j in rows[row_of[k]]:
+            sub_masks[pos[k]] |= 1 << pos[j]
+    order = group_order(sub_masks, sub_group) if rest else []
+    if order is None:
+        order = _min_degree_groups(sub_masks, sub_group)
+    rank = {g: r for r, g in enumerate(order)}
+    stages = [set() for _ in order]
+    for k in rest:
+        stages[rank[group[k]]].add(k)
+    carried: list = [set() for _ in stages]  # rows handed on to each stage
+    rows_of_group: dict = {}
+    for k in rest:
+        rows_of_group.setdefault(group[row_of[k]], []).append(row_of[k])
+    for si, stage in enumerate(stages):
+        carry_rows = carried[si]
+        while True:
+            cand = [k for k in stage if row_of[k] in rows and static_ok(k)]
+            if not cand:
+                break
+            k = min(cand, key=lambda c: ((len(cols[c]) - 1) * (len(rows[row_of[c]]) - 1), c))
+            stage.discard(k)
+            scalar_step(k)
+        pool = sorted({i for i in rows_of_group.get(order[si], ()) if i in rows} | {i for i in carry_rows if i in rows})
+        if not stage and not pool:
+            continue
+        # the diagonal block: a matching of the pool's rows to the stage's columns over the
+        # entries not known to be zero; what it leaves goes on to the next stage
+        bg = nx.Graph()
+        bg.add_nodes_from(("r", i) for i in pool)
+        bg.add_nodes_from(("c", k) for k in stage)
+        for i in pool:
+            bg.add_edges_from((("r", i), ("c", k)) for k in rows[i] if k in stage and value.get((i, k)) != 0.0)
+        match = nx.bipartite.maximum_matching(bg, top_nodes=[("r", i) for i in pool])
+        ks = sorted(k for k in stage if ("c", k) in match)
+        ps = [match[("c", k)][1] for k in ks]
+        if pv is not None and ks:
+            ks, ps = _regular_part(pv, ks, sorted(set(pool)))
+        pset, kset = set(ps), set(ks)
+        carry_rows = set(pool) - pset
+        leftover = stage - kset
+        if leftover or carry_rows:
+            if si + 1 == len(stages):
+                return None  # singular where it is known
+            # each to the first later group whose rows (for a column) or columns (for a row)
+            # it couples with, else to the next
+            for k in leftover:
+                later = [rank[group[i]] for i in cols[k] if i not in pset and rank[group[i]] > si]
+                stages[min(later, default=si + 1)].add(k)
+            for i in carry_rows:
+                later = [rank[group[j]] for j in rows[i] if j not in kset and rank[group[j]] > si]
+                carried[min(later, default=si + 1)].add(i)
+        if not ks:
+            stage.clear()
+            continue
+        below = sorted(set().union(*(cols[k] for k in ks)) - pset)
+        right = sorted(set().union(*(rows[p] for p in ps)) - kset)
+        if pv is not None and not _replay_block(pv, ps, ks, below, right):
+            return None  # ill-conditioned at the initial point: the block keeps the dense solve
+        for i in below:
+            ri = rows[i]
+            ri -= kset
+            for j in right:
+                value[(i, j)] = None
+                if j not in ri:
+                    ri.add(j)
+                    cols[j].add(i)
+        for j in right:
+            cols[j] -= pset
+        for p in ps:
+            del rows[p]
+        for k in ks:
+            del cols[k]
+        stage.clear()
+        m, nc = len(ks), len(right) + 1
+        # LU with pivot search and swaps (twice a flop), the solve of nc columns, the update
+        # of the rows below (dense over the block's columns) and the back substitution
+        flops += 2 * (2 * m ** 3 // 3) + 2 * m * m * nc + 2 * len(below) * m * nc + 2 * m * len(right)
+        steps.append(("block", ps, ks, below, right))
+    return steps, flops
+
+
+def _regular_part(pv: dict, ks: list, pool: list) -> tuple[list, list]:
+    """Columns ``ks`` and rows of ``pool`` whose block is nonsingular at the point (greedy by
+    rank, 1e-10 of the equilibrated block; all of ``ks`` where a value is unknown)."""
+    import numpy as np
+
+    a = np.array([[pv.get((i, k), 0.0) if pv.get((i, k), 0.0) is not None else np.nan for k in ks]
+                  for i in pool])
+    if not np.isfinite(a).all():
+        # unknown values: the structural matching (rows as matched) is kept
+        return ks, _matched_rows(pv, ks, pool)
+    # equilibrated (rows, then columns, by their largest entry): a finger's articulated inertia
+    # of 1e-7 next to a torso's of 1 is not a rank deficiency; an exact cancellation is
+    for _ in range(2):
+        r = np.abs(a).max(axis=1, keepdims=True)
+        a = a / np.where(r > 0, r, 1.0)
+        c = np.abs(a).max(axis=0, keepdims=True)
+        a = a / np.where(c > 0, c, 1.0)
+    tol = 1e-10
+    cs, rs = [], []
+    for c in range(len(ks)):
+        trial = cs + [c]
+        if np.linalg.matrix_rank(a[:, trial], tol=tol) == len(trial):
+            cs = trial
+    for r in range(len(pool)):
+        trial = rs + [r]
+        if len(rs) < len(cs) and np.linalg.matrix_rank(a[np.ix_(trial, cs)], tol=tol) == len(trial):
+            rs = trial
+    if len(rs) < len(cs):  # the columns again, independent on those rows
+        sub = []
+        for c in cs:
+            trial = sub + [c]
+            if len(sub) < len(rs) and np.linalg.matrix_rank(a[np.ix_(rs, trial)], tol=tol) == len(trial):
+                sub = trial
+        cs = sub
+    return [ks[c] for c in cs], [pool[r] for r in rs]
+
+
+def _matched_rows(pv: dict, ks: list, pool: list) -> list:
+    bg = nx.Graph()
+    bg.add_nodes_from(("r", i) for i in pool)
+    for i in pool:
+        bg.add_edges_from((("r", i), ("c", k)) for k in ks if (i, k) in pv)
+    match = nx.bipartite.maximum_matching(bg, top_nodes=[("r", i) for i in pool])
+    return [match[("c", k)][1] for k in ks]
+
+
+def _replay_block(pv: dict, ps: list, ks: list, below: list, right: list) -> bool:
+    """The point values of ``below`` x ``right`` after the block step (None where unknown);
+    False when the block's pivot ratio there (as ``bg_block_solve`` returns it) exceeds
+    :data:`SAFE_RATIO`."""
+    import numpy as np
+
+    def get(i, k):
+        v = pv.get((i, k), 0.0)
+        return np.nan if v is None else v
+
+    d = np.array([[get(p, k) for k in ks] for p in ps])
+    if np.isfinite(d).all():
+        try:
+            block_solve(d.tolist(), [[1.0]] * len(ks))
+            a = d.copy()
+            least, scale = np.inf, np.abs(a).max()
+            for k in range(len(ks)):
+                p = k + int(np.argmax(np.abs(a[k:, k])))
+                a[[k, p]] = a[[p, k]]
+                least = min(least, abs(a[k, k]))
+                a[k + 1:, k:] -= np.outer(a[k + 1:, k] / a[k, k], a[k, k:])
+            if scale / least > SAFE_RATIO:
+                return False
+        except ZeroDivisionError:
+            return False
+    c = np.array([[get(p, j) for j in right] for p in ps]).reshape(len(ps), len(right))
+    l = np.array([[get(i, k) for k in ks] for i in below]).reshape(len(below), len(ks))
+    try:
+        upd = l @ np.linalg.solve(d, c) if right and below else np.zeros((len(below), len(right)))
+    except np.linalg.LinAlgError:
+        upd = np.full((len(below), len(right)), np.nan)
+    for a, i in enumerate(below):
+        for bj, j in enumerate(right):
+            v = get(i, j) - upd[a, bj]
+            pv[(i, j)] = float(v) if np.isfinite(v) else None
+    return True
+
+
+def _block_plan(b) -> Plan | None:
+    """:func:`_plan` with :func:`block_elimination`: the cheapest granularity among
+    :data:`CLUSTER_SIZES` by the block elimination's estimated cost (which reads the constant
+    entries, so the partials), or None when it is not below :data:`GAIN` of the dense cost."""
+    n = b.size
+    dense = _tangent_cost(b) + 2 * (2 * n ** 3 // 3 + 2 * n * n)
+    best, seen = None, []
+    for size in CLUSTER_SIZES:
+        shape, _ng = local_block(b, size, structure_only=True)
+        if shape is None:
+            continue
+        sig = (tuple(shape.res_masks), tuple(shape.groups))
+        if sig in seen:
+            continue
+        seen.append(sig)
+        blk, ngroups = local_block(b, size)
+        if blk is None:
+            continue
+        blk._point = getattr(b, "_point", None)
+        el = block_elimination(blk.res_masks, blk.groups, _point_rows(blk, None),
+                               _point_rows(blk) if blk._point is not None else None)
+        if el is None:
+            continue
+        cost = _tangent_cost(blk) + el[1]
+        if best is None or cost < best[0]:
+            best = (cost, size, blk, ngroups, el[0])
+    if best is None:
+        return None
+    cost, size, blk, ngroups, steps = best
+    if MODE != "structured" and not cost < GAIN * dense:
+        return None
+    blk._point = getattr(b, "_point", None)
+    plan = Plan(blk, steps, ngroups, cost, dense)
+    plan.cluster = size
+    return plan
+
+
+def _min_degree_groups(res_masks: list[int], group: list) -> list:
+    """The groups in minimum-degree order of their coupling graph (the elimination game: a
+    group eliminated couples its neighbours; ties by name): leaves first on a tree with a few
+    extra couplings (the fingers' joints that read their grandparent's variables)."""
+    adj: dict = {g: set() for g in set(group)}
+    for i, m in enumerate(res_masks):
+        for k in _bits(m):
+            if group[i] != group[k]:
+                adj[group[i]].add(group[k])
+                adj[group[k]].add(group[i])
+    order = []
+    heap = [(len(nb), str(g), g) for g, nb in adj.items()]
+    heapq.heapify(heap)
+    while heap:
+        d, _s, g = heapq.heappop(heap)
+        if g not in adj or d != len(adj[g]):
+            continue
+        nb = adj.pop(g)
+        order.append(g)
+        for h in nb:
+            adj[h].discard(g)
+            adj[h] |= nb - {h}
+        for h in nb:
+            heapq.heappush(heap, (len(adj[h]), str(h), h))
+    return order
+
+
+def block_solve(d: list, c: list) -> list:
+    """``d^-1 c`` by LU with partial pivoting (the NumPy backend's diagonal blocks).
+
+    Raises ZeroDivisionError when a pivot is at most :data:`BLOCK_PIVOT` of the block's
+    largest entry, when that ratio exceeds :data:`MAX_MULTIPLIER`, or when an entry is not
+    finite (the generated code then takes the dense fallback), as ``bg_block_solve`` in
+    bg_linalg.h (which returns the ratio for the generated code to check).
+    """
+    import numpy as np
+
+    a = np.array(d, dtype=float)
+    x = np.array(c, dtype=float)
+    m = len(a)
+    scale = float(np.abs(a).max()) if m else 0.0
+    if not np.isfinite(scale) or not np.isfinite(x).all() or scale == 0.0:
+        raise ZeroDivisionError("block")
+    for k in range(m):
+        p = k + int(np.argmax(np.abs(a[k:, k])))
+        if not abs(a[p, k]) > BLOCK_PIVOT * scale or not scale / abs(a[p, k]) <= MAX_MULTIPLIER:
+            raise ZeroDivisionError("block")
+        if p != k:
+            a[[k, p]] = a[[p, k]]
+            x[[k, p]] = x[[p, k]]
+        if k + 1 < m:
+            l = a[k + 1:, k] / a[k, k]
+            a[k + 1:, k:] -= np.outer(l, a[k, k:])
+            x[k + 1:] -= np.outer(l, x[k])
+    for k in reversed(range(m)):
+        x[k] = (x[k] - a[k, k + 1:] @ x[k + 1:]) / a[k, k]
+    return x.tolist()
