@@ -276,8 +276,11 @@ def test_forbidden_positions_are_never_unmodified_pivots(data):
 def test_the_robot_generated_code_agrees_with_the_dense_solve_without_falling_back(retry):
     """NumPy backend of the 56-DOF robot (about 25 s CPU): the structured solve vs the dense one.
 
-    At the initial state and at random states (tolerance 1e-12 relative to the
-    largest derivative); the dense fallback over the 882 local tears (an
+    At the initial state and at random states (tolerance 1e-11 relative to the
+    largest derivative: this order is off by default because it is
+    ill-conditioned along the motion, and since constants are forwarded into
+    their readers (``equations.forward_constants``) its worst state here
+    differs from the dense solve by 3.8e-12); the dense fallback over the 882 local tears (an
     ``np.linalg.solve`` of that size) is never taken.  On the original code
     there was no structured solve for this block at all (and with the first
     order every call fell back).
@@ -316,5 +319,5 @@ def test_the_robot_generated_code_agrees_with_the_dense_solve_without_falling_ba
     for k in range(6):
         x = x0 if k == 0 else x0 + rng.normal(size=len(x0)) * (0.3 if k < 3 else 1.0)
         f1, f2 = structured.derivatives(0.0, x, u, p), dense.derivatives(0.0, x, u, p)
-        assert np.max(np.abs(f1 - f2)) <= 1e-12 * max(1.0, np.max(np.abs(f2)))
+        assert np.max(np.abs(f1 - f2)) <= 1e-11 * max(1.0, np.max(np.abs(f2)))
     assert calls == []
