@@ -72,12 +72,52 @@ def assert_bitwise(system, a, b, seed: int, n: int = 20) -> None:
 
 def test_switch(monkeypatch):
     monkeypatch.setattr(template, "ENABLED", False)
-    assert not template.enabled()
+    assert not template.enabled(10 ** 9)
     monkeypatch.setenv("BONDGRAPH_C_TEMPLATE", "1")
-    assert template.enabled()
+    assert template.enabled(1)
     monkeypatch.setattr(template, "ENABLED", True)
     monkeypatch.setenv("BONDGRAPH_C_TEMPLATE", "0")
+    assert not template.enabled(10 ** 9)
+    monkeypatch.delenv("BONDGRAPH_C_TEMPLATE")
+    assert template.enabled(1)
+    monkeypatch.setattr(template, "ENABLED", None)  # the default: by size
+    assert template.enabled(template.MIN_PROGRAM)
+    assert not template.enabled(template.MIN_PROGRAM - 1)
     assert not template.enabled()
+
+
+def test_default_rule_by_size(monkeypatch):
+    """The default (no variable, ``ENABLED`` None) rewrites a function of at least
+    ``MIN_PROGRAM`` items and leaves a smaller one byte for byte as with
+    ``BONDGRAPH_C_TEMPLATE=0``; the rewritten library is bitwise equal to the unrolled one."""
+    from bench_template import capture_items
+
+    assert template.ENABLED is None
+    system = identical_chain(4)
+    monkeypatch.setenv("BONDGRAPH_C_TEMPLATE", "0")
+    plain_source = generate_c(system, jacobian=False)
+    plain = compile_c_model(system)
+    monkeypatch.delenv("BONDGRAPH_C_TEMPLATE")
+    n = len(capture_items(system)["bg_derivatives"])
+    monkeypatch.setattr(template, "MIN_PROGRAM", n + 1)  # a small program: below the limit
+    assert generate_c(system, jacobian=False) == plain_source
+    monkeypatch.setattr(template, "MIN_PROGRAM", n)  # a large program: at the limit
+    source = generate_c(system, jacobian=False)
+    assert "/* template:" in source and source != plain_source
+    looped = compile_c_model(system)
+    assert "/* template:" in looped.source
+    assert_bitwise(system, plain, looped, seed=4)
+
+
+def test_default_limit_leaves_chain_8_alone(monkeypatch):
+    """With the shipped limit, chain N = 8 (about 5.5 k items, slower looped:
+    docs/benchmarks.md "Per-kind code") keeps its unrolled code."""
+    system = identical_chain(8)
+    default = generate_c(system, jacobian=False)
+    monkeypatch.setenv("BONDGRAPH_C_TEMPLATE", "0")
+    assert default == generate_c(system, jacobian=False)
+    monkeypatch.setenv("BONDGRAPH_C_TEMPLATE", "1")
+    assert "/* template:" in generate_c(system, jacobian=False)
 
 
 def test_rewrite_of_a_small_program():

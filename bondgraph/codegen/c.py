@@ -807,7 +807,7 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
         else:
             em.step(st)
     _check_flushed(em, name)
-    em.lines, n_tw, _ = template.rewrite(em.lines) if template.enabled() else (em.lines, 0, None)
+    em.lines, n_tw, _ = template.rewrite(em.lines) if template.enabled(len(em.lines)) else (em.lines, 0, None)
     sig = _SIG.format(extra="".join(f"double *BG__RESTRICT {o}, " for o in outs))
     prologue = "    (void)t; (void)x; (void)u; (void)p; (void)work;"
     if not chunked:

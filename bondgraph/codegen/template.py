@@ -1,8 +1,10 @@
-"""Repeated code as loops over instances (issue 9, "emit less code"); off by default.
+"""Repeated code as loops over instances (issue 9, "emit less code"); on for big functions.
 
 Stage: rewrites the function-scope items of one C function of the C backend
 (:func:`bondgraph.codegen.c._function`, before chunking) and returns the new
-items.  Used only when :func:`enabled` (``$BONDGRAPH_C_TEMPLATE=1``, or :data:`ENABLED`).
+items.  Used when :func:`enabled` for that function: ``$BONDGRAPH_C_TEMPLATE=1``
+(always) / ``0`` (never), else :data:`ENABLED` when set, else by size: functions
+of at least :data:`MIN_PROGRAM` items.
 
 A model built of identical components gives a program in which runs of
 consecutive statements repeat up to the names of their values and their
@@ -37,7 +39,10 @@ chains N = 32 / 64 the C halves (36.5 k to 17.0 k lines, 76.0 k to 37.6 k),
 so do gcc's time and the machine code (1.83 MB to 0.90 MB at N = 64), and
 the right-hand side is 1.4x / 2.0-2.5x faster (2.40x pinocchio's ABA at N = 64
 instead of 4.69x); for N <= 16 and ``robots/mobile_manipulator.bg`` (whose
-repeats are short) it changes nothing beyond noise.  Hence off by default.
+repeats are short) it changes nothing beyond noise.  Re-measured on the main
+of 07:30 UTC (same section): chains N = 32 / 64 1.4x / 2.1x faster, N = 8, 16
+and the 18-DOF robot (<= 6 k items) 2-7% slower, the 56-DOF robot (33 k
+items) equal; hence on by size (:data:`MIN_PROGRAM`).
 """
 from __future__ import annotations
 
@@ -47,10 +52,16 @@ import re
 
 import numpy as np
 
-__all__ = ["ENABLED", "enabled", "rewrite", "find_runs", "canonical", "shape", "tandem_repeats", "BASE"]
+__all__ = ["ENABLED", "MIN_PROGRAM", "enabled", "rewrite", "find_runs", "canonical", "shape", "tandem_repeats", "BASE"]
 
-#: whether the C backend writes repeated runs as loops when ``$BONDGRAPH_C_TEMPLATE`` is not set
-ENABLED = False
+#: whether the C backend writes repeated runs as loops when ``$BONDGRAPH_C_TEMPLATE`` is not set:
+#: True / False for every function, None (the default) by size (:data:`MIN_PROGRAM`)
+ENABLED: bool | None = None
+#: by default a function is rewritten when it has at least this many items (statements or braced
+#: blocks, before chunking).  docs/benchmarks.md "Per-kind code": the functions that gain
+#: (chains N = 32, 64: 25 k, 52 k items of bg_derivatives) or are equal (assistant.bg, 33 k)
+#: are above it, those that lose 2-7% (chains N = 8, 16, mobile_manipulator.bg: <= 6 k) below
+MIN_PROGRAM = 12000
 #: a run is looped only if copies x period is at least this many items
 #: (chain N = 64, docs/benchmarks.md "Per-kind code": period >= 2 and >= 8 items 57.9 us;
 #: period >= 1: 61.1 us, >= 1 and >= 4 items: 59.9 us; >= 3 and >= 16 items: 65.8 us; unrolled 126.8 us)
@@ -75,10 +86,19 @@ ARRAYS = frozenset({"x", "u", "p", "work", "dx", "y", "G"})
 _WORDS = frozenset({"t", "NAN", "INFINITY"})
 
 
-def enabled() -> bool:
-    """``$BONDGRAPH_C_TEMPLATE`` when set (``1``: on, anything else: off), else :data:`ENABLED`."""
+def enabled(n_items: int | None = None) -> bool:
+    """Whether to rewrite a function of ``n_items`` items.
+
+    ``$BONDGRAPH_C_TEMPLATE`` when set (``1``: on, anything else: off), else
+    :data:`ENABLED` when not None, else ``n_items >= MIN_PROGRAM`` (False
+    when ``n_items`` is not given).
+    """
     env = os.environ.get("BONDGRAPH_C_TEMPLATE", "").strip()
-    return env == "1" if env else ENABLED
+    if env:
+        return env == "1"
+    if ENABLED is not None:
+        return bool(ENABLED)
+    return n_items is not None and n_items >= MIN_PROGRAM
 
 
 def shape(item: str) -> str:
