@@ -40,7 +40,7 @@ so do gcc's time and the machine code (1.83 MB to 0.90 MB at N = 64), and
 the right-hand side is 1.4x / 2.0-2.5x faster (2.40x pinocchio's ABA at N = 64
 instead of 4.69x); for N <= 16 and ``robots/mobile_manipulator.bg`` (whose
 repeats are short) it changes nothing beyond noise.  Re-measured on the main
-of 07:30 UTC (same section): chains N = 32 / 64 1.4x / 2.1x faster, N = 8, 16
+of 07:30 UTC (same section): chains N = 32 / 64 1.4x / 1.7-2.1x faster, N = 8, 16
 and the 18-DOF robot (<= 6 k items) 2-7% slower, the 56-DOF robot (33 k
 items) equal; hence on by size (:data:`MIN_PROGRAM`).
 """
