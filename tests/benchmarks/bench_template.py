@@ -101,6 +101,8 @@ def report(label: str, items: list[str], show: int) -> dict:
     print(f"    rewrite (MIN_ITEMS={tp.MIN_ITEMS}, MIN_PERIOD={tp.MIN_PERIOD}): {len(used)} loops over "
           f"{sum(p * k for _, p, k in used)} items; {lines} -> {newlines} lines, {nslots} work slots "
           f"[{time.process_time() - t0:.1f} s]")
+    print(f"    default rule: {'on' if n >= tp.MIN_PROGRAM else 'off'} ({n} items, MIN_PROGRAM={tp.MIN_PROGRAM}; "
+          f"$BONDGRAPH_C_TEMPLATE overrides)")
     return {"model": label, "items": n, "lines": lines, "covered": cov, "body": body, "runs": len(runs),
             "new_lines": newlines}
 
