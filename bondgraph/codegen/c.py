@@ -825,9 +825,10 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
         protos.append(f"BG__HIDDEN int {fn}{csig};")
         text = [f"BG__HIDDEN int {fn}{csig}", "{",
                 prologue + f" double *V = work + {voff}; (void)V; double *G = V + {len(slots)}; (void)G;"]
-        text += [f"    const double {v} = V[{slots[v]}];" for v in loads[i]]
+        items, direct = _plumb(items, loads[i], stores[i], slots)
+        text += [f"    const double {v} = V[{slots[v]}];" for v in loads[i] if v not in direct]
         text += items
-        text += [f"    V[{slots[v]}] = {v};" for v in stores[i]]
+        text += [f"    V[{slots[v]}] = {v};" for v in stores[i] if v not in direct]
         text += ["    return BG_OK;", "}"]
         parts.append("\n".join(text))
     main = protos + [f"int {name}{sig}", "{", prologue] + head + ["    int rc_;"]
@@ -835,6 +836,58 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     main += tail + ["    return BG_OK;", "}"]
     end = max(em.work, voff + len(slots) + em.tangents)
     return [t.replace(template.BASE, str(end)) for t in ["\n".join(main)] + parts], end + n_tw
+
+
+def _plumb(items: list[str], loads: list, stores: list, slots: dict) -> tuple[list[str], set]:
+    """One chunk's items with the crossing locals it mentions once written or read in ``V`` directly.
+
+    A local that the chunk loads and reads once (not in a loop) is read as
+    ``V[slot]`` there instead of being loaded into a local first; one that it
+    stores and mentions only where it defines it (a one-statement item
+    ``const double v = ...;``) is defined as ``V[slot] = ...;`` instead of
+    being stored at the end.  The same double reaches the same reader, so the
+    numbers keep their bits (``tests/test_c_plumbing.py``).  Returns the items
+    and the locals so handled (they need no load or store line).
+    """
+    if not loads and not stores:
+        return items, set()
+    count: dict = {}
+    where: dict = {}
+    for j, item in enumerate(items):
+        for v in _LOCAL.findall(_C_COMMENT.sub("", item) if "/*" in item else item):
+            count[v] = count.get(v, 0) + 1
+            where[v] = j
+    sub = {}
+    for v in loads:
+        if count.get(v) == 1 and not re.search(r"\b(?:for|while|do)\b", items[where[v]]):
+            sub[v] = f"V[{slots[v]}]"
+    define = {}
+    for v in stores:
+        if count.get(v) == 1:
+            item = items[where[v]]
+            m = _CONST_DEF.match(item) if "\n" not in item else None
+            if m and m.group(1) == v and item.count(";") == 1 and "/*" not in item:
+                define[where[v]] = v
+    if not sub and not define:
+        return items, set()
+    touched = {where[v] for v in sub} | set(define)
+
+    def rename(m):
+        return sub.get(m.group(0), m.group(0))
+
+    out = list(items)
+    for j in touched:
+        item = items[j]
+        if j in define:
+            m = _CONST_DEF.match(item)
+            ind = item[:len(item) - len(item.lstrip())]
+            out[j] = f"{ind}V[{slots[define[j]]}] = {_LOCAL.sub(rename, item[m.end():])}"
+        elif "/*" in item:  # names in comments stay
+            parts = re.split(r"(/\*.*?\*/)", item, flags=re.S)
+            out[j] = "".join(q if q.startswith("/*") else _LOCAL.sub(rename, q) for q in parts)
+        else:
+            out[j] = _LOCAL.sub(rename, item)
+    return out, set(sub) | set(define.values())
 
 
 def _reads(st) -> set:
@@ -912,22 +965,63 @@ def _far_to_memory(items: list[str], base: int, chunk_lines: int) -> tuple[list[
     return out, len(far)
 
 
+#: a chunk ends at the item boundary, among those that leave it between CUT_SLACK * chunk_lines
+#: and chunk_lines lines, where the fewest locals are live (mentioned on both sides): each of
+#: them costs a store to ``V`` and a load per later chunk that reads it (see :func:`_crossing`).
+CUT_SLACK = 0.5
+
+
+def _live_across(items: list[str]) -> tuple[list[int], list[set]]:
+    """For each item boundary (after item i), how many locals are mentioned both before and after it;
+    and the set of locals each item mentions."""
+    mentions = [set(_LOCAL.findall(_C_COMMENT.sub("", it) if "/*" in it else it)) for it in items]
+    first: dict = {}
+    last: dict = {}
+    for i, names in enumerate(mentions):
+        for v in names:
+            first.setdefault(v, i)
+            last[v] = i
+    delta = [0] * (len(items) + 1)
+    for v, i in first.items():
+        if last[v] > i:
+            delta[i] += 1
+            delta[last[v]] -= 1
+    live, acc = [], 0
+    for d in delta[:len(items)]:
+        acc += d
+        live.append(acc)
+    return live, mentions
+
+
 def _split_items(items: list[str], chunk_lines: int) -> tuple[list[list[str]], list[set]]:
     """Consecutive items grouped into chunks of at most ``chunk_lines`` lines (an item is never cut),
-    and the set of locals each chunk mentions."""
-    chunks: list[list[str]] = []
-    cur: list[str] = []
-    count = 0
-    for item in items:
-        k = item.count("\n") + 1
-        if cur and count + k > chunk_lines:
-            chunks.append(cur)
-            cur, count = [], 0
-        cur.append(item)
-        count += k
-    if cur or not chunks:
-        chunks.append(cur)
-    used = [set(_LOCAL.findall(_C_COMMENT.sub("", "\n".join(ch)))) for ch in chunks]
+    each cut where the fewest locals cross (see :data:`CUT_SLACK`), and the set of locals each chunk
+    mentions."""
+    live, mentions = _live_across(items)
+    sizes = [item.count("\n") + 1 for item in items]
+    lo = max(1, int(CUT_SLACK * chunk_lines))
+    bounds: list[int] = []  # chunk i is items[bounds[i-1]:bounds[i]]
+    start, n = 0, len(items)
+    while start < n:
+        count, best, end = 0, None, start
+        while end < n and (end == start or count + sizes[end] <= chunk_lines):
+            count += sizes[end]
+            end += 1
+            if count >= lo and (best is None or live[end - 1] <= live[best - 1]):
+                best = end
+        if end >= n:
+            best = n
+        elif best is None:
+            best = end
+        bounds.append(best)
+        start = best
+    chunks, used, start = [], [], 0
+    for b in bounds:
+        chunks.append(items[start:b])
+        used.append(set().union(*mentions[start:b]))
+        start = b
+    if not chunks:
+        chunks, used = [[]], [set()]
     return chunks, used
 
 
