@@ -817,6 +817,9 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     em.tangents += far
     chunks, used = _split_items(items, chunk_lines)
     slots, loads, stores = _crossing(chunks, used)
+    end = max(em.work, voff + len(slots) + em.tangents)
+    chunks, trig = _shared_trig(chunks, end)
+    end += len(trig)
     csig = sig
     args = ", ".join(("t", "x", "u", "p") + outs + ("work",))
     protos, parts = [], []
@@ -831,11 +834,37 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
         text += [f"    V[{slots[v]}] = {v};" for v in stores[i] if v not in direct]
         text += ["    return BG_OK;", "}"]
         parts.append("\n".join(text))
-    main = protos + [f"int {name}{sig}", "{", prologue] + head + ["    int rc_;"]
+    main = protos + [f"int {name}{sig}", "{", prologue] + head + trig + ["    int rc_;"]
     main += [f"    if ((rc_ = bg__{name[3:]}_{i}({args}))) return rc_;" for i in range(len(chunks))]
     main += tail + ["    return BG_OK;", "}"]
-    end = max(em.work, voff + len(slots) + em.tangents)
     return [t.replace(template.BASE, str(end)) for t in ["\n".join(main)] + parts], end + n_tw
+
+
+#: a sine or cosine of the inputs of a call (x, u, p, t and numbers, no brackets inside)
+_TRIG = re.compile(r"\b(?:sin|cos)\((?:[xup]\[\d+\]|\bt\b|[0-9.eE]+|[ +\-*/])+\)")
+
+
+def _shared_trig(chunks: list, base: int) -> tuple[list, list[str]]:
+    """Each sin/cos of the call's inputs that several chunks compute, computed once in ``work[base..]``.
+
+    Returns the chunks reading ``work[base + k]`` instead, and the statements
+    that fill those slots (for the contract function, before its first
+    chunk).  The same call on the same double gives the same bits.
+    """
+    seen: dict = {}
+    for i, items in enumerate(chunks):
+        for call in set(_TRIG.findall("\n".join(items))):
+            seen.setdefault(call, set()).add(i)
+    shared = sorted((c for c, where in seen.items() if len(where) > 1), key=lambda c: min(seen[c]))
+    if not shared:
+        return chunks, []
+    slot = {c: f"work[{base + k}]" for k, c in enumerate(shared)}
+
+    def sub(m):
+        return slot.get(m.group(0), m.group(0))
+
+    out = [[_TRIG.sub(sub, it) if ("sin(" in it or "cos(" in it) else it for it in items] for items in chunks]
+    return out, [f"    {slot[c]} = {c};" for c in shared]
 
 
 def _plumb(items: list[str], loads: list, stores: list, slots: dict) -> tuple[list[str], set]:
