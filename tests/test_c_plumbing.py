@@ -1,0 +1,112 @@
+"""The plumbing between chunk functions (issue 9, C build): fewer ``V`` lines, shared trig, same bits.
+
+A split function passes the locals that cross a cut through ``V`` in
+``work`` (``bondgraph.codegen.c``, "splitting").  Three things cut that
+plumbing, none of which may change a number:
+
+* chunks end where the fewest locals are live across the cut
+  (``c._split_items``, ``CUT_SLACK``);
+* a crossing local that a chunk reads once is read as ``V[k]`` there, and one
+  that its chunk only defines is defined as ``V[k] = ...`` (``c._plumb``);
+* a sin/cos of the call's inputs that several chunks compute is computed once
+  into ``work`` (``c._shared_trig``).
+
+The reference for the counts is the old scheme, rebuilt from the same code
+with the greedy cut (``CUT_SLACK = 1``: a chunk ends only when the next item
+would not fit) and ``_plumb`` as the identity; the reference for the numbers
+is the unsplit library (no chunks, no ``V``, every trig call in place),
+compared bitwise.
+"""
+from __future__ import annotations
+
+import re
+import shutil
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_c_backend import random_points  # noqa: E402
+
+from bondgraph.codegen import c as cmod  # noqa: E402
+from bondgraph.codegen.c import compile_c_model, generate_c  # noqa: E402
+
+pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="needs gcc")
+
+_LOAD = re.compile(r"^\s*const double \w+ = V\[\d+\];$", re.M)
+_STORE = re.compile(r"^\s*V\[\d+\] = \w+;$", re.M)
+_V_ANY = re.compile(r"\bV\[\d+\]")
+_SYSTEM: list = []
+
+
+def chain3():
+    """Three identical 3D links (bench_scale's chain): trig of every angle, one linear block."""
+    if not _SYSTEM:
+        sys.path.insert(0, str(Path(__file__).resolve().parent / "benchmarks"))
+        from bench_scale import build_chain
+
+        from bondgraph.equations import compile_model
+
+        _SYSTEM.append(compile_model(build_chain(3)))
+    return _SYSTEM[0]
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path_factory, monkeypatch):
+    monkeypatch.setenv("BONDGRAPH_CACHE_DIR", str(tmp_path_factory.getbasetemp() / "bg-cache"))
+
+
+def source(monkeypatch, chunk: int, old: bool = False) -> str:
+    monkeypatch.setenv("BONDGRAPH_C_CHUNK", str(chunk))
+    with monkeypatch.context() as m:
+        if old:
+            m.setattr(cmod, "CUT_SLACK", 1.0)
+            m.setattr(cmod, "_plumb", lambda items, loads, stores, slots: (items, set()))
+            m.setattr(cmod, "_shared_trig", lambda chunks, base: (chunks, []))
+        return generate_c(chain3(), jacobian=False)
+
+
+def test_fewer_v_lines_than_the_old_plumbing(monkeypatch):
+    old = source(monkeypatch, 60, old=True)
+    new = source(monkeypatch, 60)
+    n_old = len(_LOAD.findall(old)) + len(_STORE.findall(old))
+    n_new = len(_LOAD.findall(new)) + len(_STORE.findall(new))
+    assert n_old > 20  # the model really crosses many cuts
+    # most crossing locals are read once by the next chunk, or only defined in their own:
+    # those need no load or store line any more
+    assert n_new < 0.6 * n_old, (n_new, n_old)
+    assert new.count("\n") < old.count("\n")
+    # every V slot still written is read somewhere (no dead plumbing) and the other way round
+    written = set(re.findall(r"\b(V\[\d+\]) = ", new))
+    read = set(_V_ANY.findall(re.sub(r"\bV\[\d+\] = ", "", new)))
+    assert written == read
+
+
+def test_each_shared_trig_value_is_computed_once(monkeypatch):
+    old = source(monkeypatch, 25, old=True)
+    new = source(monkeypatch, 25)
+    fills = re.findall(r"^    (work\[\d+\]) = ((?:sin|cos)\(.*\));$", new, re.M)
+    assert fills, "the chain's angles are needed in several chunks"
+    calls = re.compile(r"\b(?:sin|cos)\([^()]*\)")
+    for slot, call in fills:
+        # the call text appears once (its fill) in the new source, in several chunks of the old one
+        assert new.count(call) == 1, call
+        chunks_old = [f for f in old.split("\nBG__HIDDEN int bg__derivatives_")[1:] if call in f]
+        assert len(chunks_old) > 1, call
+        assert slot in new.replace(f"{slot} = {call}", "")
+    assert len(calls.findall(new)) < len(calls.findall(old))
+
+
+@pytest.mark.parametrize("chunk", [7, 25, 60])
+def test_same_bits_as_unsplit(chunk, monkeypatch):
+    system = chain3()
+    monkeypatch.setenv("BONDGRAPH_C_CHUNK", "0")
+    plain = compile_c_model(system)
+    monkeypatch.setenv("BONDGRAPH_C_CHUNK", str(chunk))
+    split = compile_c_model(system)
+    assert "bg__derivatives_1(" in split.source and "bg__derivatives_1(" not in plain.source
+    for t, x, u, p in random_points(system, n=5, seed=3):
+        np.testing.assert_array_equal(split.derivatives(t, x, u, p), plain.derivatives(t, x, u, p))
+        np.testing.assert_array_equal(split.outputs(t, x, u, p), plain.outputs(t, x, u, p))
