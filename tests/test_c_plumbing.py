@@ -8,6 +8,8 @@ plumbing, none of which may change a number:
   (``c._split_items``, ``CUT_SLACK``);
 * a crossing local that a chunk reads once is read as ``V[k]`` there, and one
   that its chunk only defines is defined as ``V[k] = ...`` (``c._plumb``);
+* a one-line copy ``const double a = b;`` of a ``const`` local is dropped and
+  its readers read b (``c._drop_copies``);
 * a sin/cos of the call's inputs that several chunks compute is computed once
   into ``work`` (``c._shared_trig``).
 
@@ -65,6 +67,7 @@ def source(monkeypatch, chunk: int, old: bool = False) -> str:
             m.setattr(cmod, "CUT_SLACK", 1.0)
             m.setattr(cmod, "_plumb", lambda items, loads, stores, slots: (items, set()))
             m.setattr(cmod, "_shared_trig", lambda chunks, base: (chunks, []))
+            m.setattr(cmod, "_drop_copies", lambda items: items)
         return generate_c(chain3(), jacobian=False)
 
 
@@ -97,6 +100,23 @@ def test_each_shared_trig_value_is_computed_once(monkeypatch):
         assert len(chunks_old) > 1, call
         assert slot in new.replace(f"{slot} = {call}", "")
     assert len(calls.findall(new)) < len(calls.findall(old))
+
+
+def test_dropped_copies_read_their_source():
+    """Copies of a const local are dropped (also chains of them); copies of anything else stay."""
+    items = ["    const double v1 = x[0]*2.0;",
+             "    const double v2 = v1;",
+             "    const double v3 = v2;",
+             "    double v4;",
+             "    { v4 = v3 + 1.0; }",
+             "    const double v5 = v4;",
+             "    /* v3 */ dx[0] = v3*v5;"]
+    out = cmod._drop_copies(items)
+    assert out == ["    const double v1 = x[0]*2.0;",
+                   "    double v4;",
+                   "    { v4 = v1 + 1.0; }",
+                   "    const double v5 = v4;",  # v4 is not const: its copy stays
+                   "    /* v3 */ dx[0] = v1*v5;"]
 
 
 @pytest.mark.parametrize("chunk", [7, 25, 60])

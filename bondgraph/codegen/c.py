@@ -29,7 +29,8 @@ index, and a reason code); then the warm starts of the nonlinear blocks
 (their last solution, one double per tear, kept between calls); then the
 matrices of large blocks (and, in split functions, of every linear block);
 then, in split functions, ``V`` (the values that cross from one chunk
-function to a later one) and ``G`` (the tangents of flat linear blocks).
+function to a later one), ``G`` (the tangents of flat linear blocks and the
+locals read far from their definition) and the shared sin/cos values.
 
 Splitting (:data:`CHUNK_STEPS`, ``$BONDGRAPH_C_CHUNK``): a function whose
 program is big is written as chunk functions of bounded size called in turn
@@ -37,7 +38,15 @@ by the contract function, and the chunks go into several translation units
 (:func:`split_units`; one file with ``/* @bg-unit */`` marks, valid C as a
 whole, which is what the FMU export compiles) built in parallel
 (``$BONDGRAPH_C_JOBS``) and linked into one library.  The numbers are the
-unsplit ones, bit for bit (``tests/test_c_split.py``).
+unsplit ones, bit for bit (``tests/test_c_split.py``).  The plumbing between
+chunks is kept small (``tests/test_c_plumbing.py``): a chunk ends at the cut,
+within its last half, where the fewest locals are live (:data:`CUT_SLACK`); a
+crossing local that a chunk reads once is read as ``V[k]`` in place, and one
+that its chunk only defines is defined as ``V[k] = ...`` (:func:`_plumb`); a
+sin/cos of the call's inputs that several chunks need is computed once into
+``work`` by the contract function before its first chunk
+(:func:`_shared_trig`).  On the chain N = 64 this took the file from 72.7 k
+to 57.8 k lines (19.0 k to 3.9 k ``V`` load and store lines).
 
 Copies write no C (``tests/test_c_build.py``): a program step or a flat
 block's inner variable that only copies a named value takes that value's C
@@ -813,7 +822,7 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     if not chunked:
         body = [f"int {name}{sig}", "{", prologue] + head + em.lines + tail + ["    return BG_OK;", "}"]
         return ["\n".join(body).replace(template.BASE, str(em.work))], em.work + n_tw
-    items, far = _far_to_memory(em.lines, em.tangents, chunk_lines)
+    items, far = _far_to_memory(_drop_copies(em.lines), em.tangents, chunk_lines)
     em.tangents += far
     chunks, used = _split_items(items, chunk_lines)
     slots, loads, stores = _crossing(chunks, used)
@@ -838,6 +847,46 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     main += [f"    if ((rc_ = bg__{name[3:]}_{i}({args}))) return rc_;" for i in range(len(chunks))]
     main += tail + ["    return BG_OK;", "}"]
     return [t.replace(template.BASE, str(end)) for t in ["\n".join(main)] + parts], end + n_tw
+
+
+_COPY = re.compile(r"(\s*)const double (\w+) = (\w+);")
+
+
+def _drop_copies(items: list[str]) -> list[str]:
+    """``items`` without the one-line copies ``const double a = b;`` of a ``const`` local b: a reads b.
+
+    Such copies (the structured solve writes a few thousand on the chain
+    N = 64) would otherwise be statements, and often a ``V`` store and load
+    when a and b fall in different chunks.  Only copies whose source is
+    defined by a one-statement ``const double`` item at function scope are
+    dropped (it is written once, before, and visible to every later item).
+    """
+    const: set = set()
+    for item in items:
+        m = _CONST_DEF.match(item) if "\n" not in item else None
+        if m and item.count(";") == 1 and _LOCAL.fullmatch(m.group(1)):
+            const.add(m.group(1))
+    alias: dict = {}
+
+    def sub(m):
+        return alias.get(m.group(0), m.group(0))
+
+    out = []
+    for item in items:
+        m = _COPY.fullmatch(item) if "\n" not in item else None
+        if m and _LOCAL.fullmatch(m.group(2)) and _LOCAL.fullmatch(m.group(3)):
+            src = alias.get(m.group(3), m.group(3))
+            if src in const:
+                alias[m.group(2)] = src
+                continue
+        if alias and _LOCAL.search(item):
+            if "/*" in item:  # names in comments stay
+                parts = re.split(r"(/\*.*?\*/)", item, flags=re.S)
+                item = "".join(q if q.startswith("/*") else _LOCAL.sub(sub, q) for q in parts)
+            else:
+                item = _LOCAL.sub(sub, item)
+        out.append(item)
+    return out
 
 
 #: a sine or cosine of the inputs of a call (x, u, p, t and numbers, no brackets inside)
