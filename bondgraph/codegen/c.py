@@ -45,8 +45,10 @@ crossing local that a chunk reads once is read as ``V[k]`` in place, and one
 that its chunk only defines is defined as ``V[k] = ...`` (:func:`_plumb`); a
 sin/cos of the call's inputs that several chunks need is computed once into
 ``work`` by the contract function before its first chunk
-(:func:`_shared_trig`).  On the chain N = 64 this took the file from 72.7 k
-to 57.8 k lines (19.0 k to 3.9 k ``V`` load and store lines).
+(:func:`_shared_trig`).  Before splitting, a one-line copy ``const double a = b;`` of a
+``const`` local is dropped and its readers read b (:func:`_drop_copies`).
+On the chain N = 64 these took the file from 72.7 k to 54.8 k lines (19.1 k
+to 3.5 k ``V`` load and store lines; docs/benchmarks.md, "Chunk plumbing").
 
 Copies write no C (``tests/test_c_build.py``): a program step or a flat
 block's inner variable that only copies a named value takes that value's C
