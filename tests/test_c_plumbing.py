@@ -64,10 +64,10 @@ def source(monkeypatch, chunk: int, old: bool = False) -> str:
     monkeypatch.setenv("BONDGRAPH_C_CHUNK", str(chunk))
     with monkeypatch.context() as m:
         if old:
-            m.setattr(cmod, "CUT_SLACK", 1.0)
-            m.setattr(cmod, "_plumb", lambda items, loads, stores, slots: (items, set()))
-            m.setattr(cmod, "_shared_trig", lambda chunks, base: (chunks, []))
-            m.setattr(cmod, "_drop_copies", lambda items: items)
+            m.setattr(cmod, "CUT_SLACK", 1.0, raising=False)
+            m.setattr(cmod, "_plumb", lambda items, loads, stores, slots: (items, set()), raising=False)
+            m.setattr(cmod, "_shared_trig", lambda chunks, base: (chunks, []), raising=False)
+            m.setattr(cmod, "_drop_copies", lambda items: items, raising=False)
         return generate_c(chain3(), jacobian=False)
 
 
