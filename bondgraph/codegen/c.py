@@ -29,7 +29,8 @@ index, and a reason code); then the warm starts of the nonlinear blocks
 (their last solution, one double per tear, kept between calls); then the
 matrices of large blocks (and, in split functions, of every linear block);
 then, in split functions, ``V`` (the values that cross from one chunk
-function to a later one) and ``G`` (the tangents of flat linear blocks).
+function to a later one), ``G`` (the tangents of flat linear blocks and the
+locals read far from their definition) and the shared sin/cos values.
 
 Splitting (:data:`CHUNK_STEPS`, ``$BONDGRAPH_C_CHUNK``): a function whose
 program is big is written as chunk functions of bounded size called in turn
@@ -37,7 +38,17 @@ by the contract function, and the chunks go into several translation units
 (:func:`split_units`; one file with ``/* @bg-unit */`` marks, valid C as a
 whole, which is what the FMU export compiles) built in parallel
 (``$BONDGRAPH_C_JOBS``) and linked into one library.  The numbers are the
-unsplit ones, bit for bit (``tests/test_c_split.py``).
+unsplit ones, bit for bit (``tests/test_c_split.py``).  The plumbing between
+chunks is kept small (``tests/test_c_plumbing.py``): a chunk ends at the cut,
+within its last half, where the fewest locals are live (:data:`CUT_SLACK`); a
+crossing local that a chunk reads once is read as ``V[k]`` in place, and one
+that its chunk only defines is defined as ``V[k] = ...`` (:func:`_plumb`); a
+sin/cos of the call's inputs that several chunks need is computed once into
+``work`` by the contract function before its first chunk
+(:func:`_shared_trig`).  Before splitting, a one-line copy ``const double a = b;`` of a
+``const`` local is dropped and its readers read b (:func:`_drop_copies`).
+On the chain N = 64 these took the file from 72.7 k to 54.8 k lines (19.1 k
+to 3.5 k ``V`` load and store lines; docs/benchmarks.md, "Chunk plumbing").
 
 Copies write no C (``tests/test_c_build.py``): a program step or a flat
 block's inner variable that only copies a named value takes that value's C
@@ -813,10 +824,13 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
     if not chunked:
         body = [f"int {name}{sig}", "{", prologue] + head + em.lines + tail + ["    return BG_OK;", "}"]
         return ["\n".join(body).replace(template.BASE, str(em.work))], em.work + n_tw
-    items, far = _far_to_memory(em.lines, em.tangents, chunk_lines)
+    items, far = _far_to_memory(_drop_copies(em.lines), em.tangents, chunk_lines)
     em.tangents += far
     chunks, used = _split_items(items, chunk_lines)
     slots, loads, stores = _crossing(chunks, used)
+    end = max(em.work, voff + len(slots) + em.tangents)
+    chunks, trig = _shared_trig(chunks, end)
+    end += len(trig)
     csig = sig
     args = ", ".join(("t", "x", "u", "p") + outs + ("work",))
     protos, parts = [], []
@@ -825,16 +839,135 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
         protos.append(f"BG__HIDDEN int {fn}{csig};")
         text = [f"BG__HIDDEN int {fn}{csig}", "{",
                 prologue + f" double *V = work + {voff}; (void)V; double *G = V + {len(slots)}; (void)G;"]
-        text += [f"    const double {v} = V[{slots[v]}];" for v in loads[i]]
+        items, direct = _plumb(items, loads[i], stores[i], slots)
+        text += [f"    const double {v} = V[{slots[v]}];" for v in loads[i] if v not in direct]
         text += items
-        text += [f"    V[{slots[v]}] = {v};" for v in stores[i]]
+        text += [f"    V[{slots[v]}] = {v};" for v in stores[i] if v not in direct]
         text += ["    return BG_OK;", "}"]
         parts.append("\n".join(text))
-    main = protos + [f"int {name}{sig}", "{", prologue] + head + ["    int rc_;"]
+    main = protos + [f"int {name}{sig}", "{", prologue] + head + trig + ["    int rc_;"]
     main += [f"    if ((rc_ = bg__{name[3:]}_{i}({args}))) return rc_;" for i in range(len(chunks))]
     main += tail + ["    return BG_OK;", "}"]
-    end = max(em.work, voff + len(slots) + em.tangents)
     return [t.replace(template.BASE, str(end)) for t in ["\n".join(main)] + parts], end + n_tw
+
+
+_COPY = re.compile(r"(\s*)const double (\w+) = (\w+);")
+
+
+def _drop_copies(items: list[str]) -> list[str]:
+    """``items`` without the one-line copies ``const double a = b;`` of a ``const`` local b: a reads b.
+
+    Such copies (the structured solve writes a few thousand on the chain
+    N = 64) would otherwise be statements, and often a ``V`` store and load
+    when a and b fall in different chunks.  Only copies whose source is
+    defined by a one-statement ``const double`` item at function scope are
+    dropped (it is written once, before, and visible to every later item).
+    """
+    const: set = set()
+    for item in items:
+        m = _CONST_DEF.match(item) if "\n" not in item else None
+        if m and item.count(";") == 1 and _LOCAL.fullmatch(m.group(1)):
+            const.add(m.group(1))
+    alias: dict = {}
+
+    def sub(m):
+        return alias.get(m.group(0), m.group(0))
+
+    out = []
+    for item in items:
+        m = _COPY.fullmatch(item) if "\n" not in item else None
+        if m and _LOCAL.fullmatch(m.group(2)) and _LOCAL.fullmatch(m.group(3)):
+            src = alias.get(m.group(3), m.group(3))
+            if src in const:
+                alias[m.group(2)] = src
+                continue
+        if alias and _LOCAL.search(item):
+            if "/*" in item:  # names in comments stay
+                parts = re.split(r"(/\*.*?\*/)", item, flags=re.S)
+                item = "".join(q if q.startswith("/*") else _LOCAL.sub(sub, q) for q in parts)
+            else:
+                item = _LOCAL.sub(sub, item)
+        out.append(item)
+    return out
+
+
+#: a sine or cosine of the inputs of a call (x, u, p, t and numbers, no brackets inside)
+_TRIG = re.compile(r"\b(?:sin|cos)\((?:[xup]\[\d+\]|\bt\b|[0-9.eE]+|[ +\-*/])+\)")
+
+
+def _shared_trig(chunks: list, base: int) -> tuple[list, list[str]]:
+    """Each sin/cos of the call's inputs that several chunks compute, computed once in ``work[base..]``.
+
+    Returns the chunks reading ``work[base + k]`` instead, and the statements
+    that fill those slots (for the contract function, before its first
+    chunk).  The same call on the same double gives the same bits.
+    """
+    seen: dict = {}
+    for i, items in enumerate(chunks):
+        for call in set(_TRIG.findall("\n".join(items))):
+            seen.setdefault(call, set()).add(i)
+    shared = sorted((c for c, where in seen.items() if len(where) > 1), key=lambda c: min(seen[c]))
+    if not shared:
+        return chunks, []
+    slot = {c: f"work[{base + k}]" for k, c in enumerate(shared)}
+
+    def sub(m):
+        return slot.get(m.group(0), m.group(0))
+
+    out = [[_TRIG.sub(sub, it) if ("sin(" in it or "cos(" in it) else it for it in items] for items in chunks]
+    return out, [f"    {slot[c]} = {c};" for c in shared]
+
+
+def _plumb(items: list[str], loads: list, stores: list, slots: dict) -> tuple[list[str], set]:
+    """One chunk's items with the crossing locals it mentions once written or read in ``V`` directly.
+
+    A local that the chunk loads and reads once (not in a loop) is read as
+    ``V[slot]`` there instead of being loaded into a local first; one that it
+    stores and mentions only where it defines it (a one-statement item
+    ``const double v = ...;``) is defined as ``V[slot] = ...;`` instead of
+    being stored at the end.  The same double reaches the same reader, so the
+    numbers keep their bits (``tests/test_c_plumbing.py``).  Returns the items
+    and the locals so handled (they need no load or store line).
+    """
+    if not loads and not stores:
+        return items, set()
+    count: dict = {}
+    where: dict = {}
+    for j, item in enumerate(items):
+        for v in _LOCAL.findall(_C_COMMENT.sub("", item) if "/*" in item else item):
+            count[v] = count.get(v, 0) + 1
+            where[v] = j
+    sub = {}
+    for v in loads:
+        if count.get(v) == 1 and not re.search(r"\b(?:for|while|do)\b", items[where[v]]):
+            sub[v] = f"V[{slots[v]}]"
+    define = {}
+    for v in stores:
+        if count.get(v) == 1:
+            item = items[where[v]]
+            m = _CONST_DEF.match(item) if "\n" not in item else None
+            if m and m.group(1) == v and item.count(";") == 1 and "/*" not in item:
+                define[where[v]] = v
+    if not sub and not define:
+        return items, set()
+    touched = {where[v] for v in sub} | set(define)
+
+    def rename(m):
+        return sub.get(m.group(0), m.group(0))
+
+    out = list(items)
+    for j in touched:
+        item = items[j]
+        if j in define:
+            m = _CONST_DEF.match(item)
+            ind = item[:len(item) - len(item.lstrip())]
+            out[j] = f"{ind}V[{slots[define[j]]}] = {_LOCAL.sub(rename, item[m.end():])}"
+        elif "/*" in item:  # names in comments stay
+            parts = re.split(r"(/\*.*?\*/)", item, flags=re.S)
+            out[j] = "".join(q if q.startswith("/*") else _LOCAL.sub(rename, q) for q in parts)
+        else:
+            out[j] = _LOCAL.sub(rename, item)
+    return out, set(sub) | set(define.values())
 
 
 def _reads(st) -> set:
@@ -912,22 +1045,63 @@ def _far_to_memory(items: list[str], base: int, chunk_lines: int) -> tuple[list[
     return out, len(far)
 
 
+#: a chunk ends at the item boundary, among those that leave it between CUT_SLACK * chunk_lines
+#: and chunk_lines lines, where the fewest locals are live (mentioned on both sides): each of
+#: them costs a store to ``V`` and a load per later chunk that reads it (see :func:`_crossing`).
+CUT_SLACK = 0.5
+
+
+def _live_across(items: list[str]) -> tuple[list[int], list[set]]:
+    """For each item boundary (after item i), how many locals are mentioned both before and after it;
+    and the set of locals each item mentions."""
+    mentions = [set(_LOCAL.findall(_C_COMMENT.sub("", it) if "/*" in it else it)) for it in items]
+    first: dict = {}
+    last: dict = {}
+    for i, names in enumerate(mentions):
+        for v in names:
+            first.setdefault(v, i)
+            last[v] = i
+    delta = [0] * (len(items) + 1)
+    for v, i in first.items():
+        if last[v] > i:
+            delta[i] += 1
+            delta[last[v]] -= 1
+    live, acc = [], 0
+    for d in delta[:len(items)]:
+        acc += d
+        live.append(acc)
+    return live, mentions
+
+
 def _split_items(items: list[str], chunk_lines: int) -> tuple[list[list[str]], list[set]]:
     """Consecutive items grouped into chunks of at most ``chunk_lines`` lines (an item is never cut),
-    and the set of locals each chunk mentions."""
-    chunks: list[list[str]] = []
-    cur: list[str] = []
-    count = 0
-    for item in items:
-        k = item.count("\n") + 1
-        if cur and count + k > chunk_lines:
-            chunks.append(cur)
-            cur, count = [], 0
-        cur.append(item)
-        count += k
-    if cur or not chunks:
-        chunks.append(cur)
-    used = [set(_LOCAL.findall(_C_COMMENT.sub("", "\n".join(ch)))) for ch in chunks]
+    each cut where the fewest locals cross (see :data:`CUT_SLACK`), and the set of locals each chunk
+    mentions."""
+    live, mentions = _live_across(items)
+    sizes = [item.count("\n") + 1 for item in items]
+    lo = max(1, int(CUT_SLACK * chunk_lines))
+    bounds: list[int] = []  # chunk i is items[bounds[i-1]:bounds[i]]
+    start, n = 0, len(items)
+    while start < n:
+        count, best, end = 0, None, start
+        while end < n and (end == start or count + sizes[end] <= chunk_lines):
+            count += sizes[end]
+            end += 1
+            if count >= lo and (best is None or live[end - 1] <= live[best - 1]):
+                best = end
+        if end >= n:
+            best = n
+        elif best is None:
+            best = end
+        bounds.append(best)
+        start = best
+    chunks, used, start = [], [], 0
+    for b in bounds:
+        chunks.append(items[start:b])
+        used.append(set().union(*mentions[start:b]))
+        start = b
+    if not chunks:
+        chunks, used = [[]], [set()]
     return chunks, used
 
 
