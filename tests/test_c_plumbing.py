@@ -88,6 +88,7 @@ def test_fewer_v_lines_than_the_old_plumbing(monkeypatch):
 
 
 def test_each_shared_trig_value_is_computed_once(monkeypatch):
+    monkeypatch.setenv("BONDGRAPH_C_TEMPLATE", "0")  # loops over copies (forced on) keep the angles inside their loop
     old = source(monkeypatch, 25, old=True)
     new = source(monkeypatch, 25)
     fills = re.findall(r"^    (work\[\d+\]) = ((?:sin|cos)\(.*\));$", new, re.M)
