@@ -23,6 +23,9 @@ References and tolerances:
 """
 from __future__ import annotations
 
+import sys
+from pathlib import Path
+
 import numpy as np
 import pytest
 import sympy as sp
@@ -31,7 +34,8 @@ from bondgraph import compile_model
 from bondgraph.codegen import blocksolve
 from bondgraph.reference import random_chain
 
-from test_block_solve import TOL, _compare, _numpy, chain_model, tree_model
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from test_block_solve import TOL, _compare, _numpy, chain_model, tree_model  # noqa: E402
 
 
 @pytest.fixture(autouse=True)
