@@ -33,7 +33,9 @@ takes longer than ``--cap`` seconds (default 900).  Columns:
   parent's resident size, so the peak is never below the benchmark
   process's own size at the fork (printed as the "fork floor"): a peak near
   that floor means gcc itself used less.
-* RHS: ``CModel.derivatives(t, x, u, p)`` per call from Python; the bare
+* RHS: ``CModel.derivatives(t, x, u, p)`` per call from Python (through the
+  extension of :mod:`bondgraph.codegen.pycall`, built before timing, where it
+  builds; the table's footer says which path was used); the bare
   ctypes call of ``bg_derivatives`` on loaded buffers (no copies); and per
   state inside one ``derivatives_batch`` call over about 2 ms worth of states
   (10 to ``--batch``).  Each
@@ -225,6 +227,16 @@ def child(which: str, batch: int, build: bool = True) -> None:
     x = system.initial_state() + rng.uniform(-0.3, 0.3, len(system.states))
     u = np.array([i[2] for i in system.inputs], dtype=float) + 1e-3
     p = np.array([v for _, _, v, _ in system.parameters], dtype=float)
+    # the call path a long run ends on: the extension of bondgraph.codegen.pycall (built now, not
+    # after pycall.BUILD_AFTER ctypes calls somewhere inside the timing batches), else ctypes
+    from bondgraph.codegen import pycall
+
+    if pycall.enabled() and cm._fast is None:
+        cm._fast = pycall.caller_for(cm, build=True)
+        if cm._fast is not None:
+            cm._addr = pycall.addr_function()
+        cm._fast_wanted = False
+    call_path = "extension" if cm._fast is not None else "ctypes"
     cm.derivatives(0.0, x, u, p)  # loads the ctypes buffers for the bare call
     # about 2 ms per batch call (at most ``batch`` states), like the other timing batches
     t0 = time.perf_counter()
@@ -262,7 +274,8 @@ def child(which: str, batch: int, build: bool = True) -> None:
             note = f"no pinocchio model from its URDF: {type(exc).__name__}: {exc}"
             pin = None
     best = interleaved(cases)
-    emit(stage="rhs", one=best["one"], bare=best["bare"], batch=best["batch"], batch_states=batch)
+    emit(stage="rhs", one=best["one"], bare=best["bare"], batch=best["batch"], batch_states=batch,
+         call=call_path)
     if pin is not None and "aba" in best:
         emit(stage="pin", available=True, version=pin.__version__, aba=best["aba"], check=err, note=note)
     else:
@@ -354,6 +367,9 @@ def main() -> None:
               f"| {fmt(rhs, 'one', 1e6)} | {fmt(rhs, 'bare', 1e6)} | {fmt(rhs, 'batch', 1e6)} | {fmt(pin, 'aba', 1e6)} | {ratio} |")
         if "stopped" in r:
             print(f"|   ({name}: stopped: {r['stopped']}) |" + " |" * 15)
+    paths = sorted({r["rhs"].get("call", "ctypes") for r in res.values() if "rhs" in r})
+    if paths:
+        print(f"RHS one call through: {', '.join(paths)} (the extension of bondgraph.codegen.pycall, else ctypes)")
     floors = [r["gcc"]["fork_floor_mb"] for r in res.values() if "gcc" in r]
     if floors:
         print(f"gcc peak floor (the benchmark process's own resident size at the fork): "
