@@ -100,6 +100,18 @@ CC = "gcc"
 BIG_PROGRAM = 5000
 #: Blocks up to this size keep their matrices on the stack; bigger ones use ``work``.
 STACK_BLOCK = 32
+
+#: flat linear blocks (chunked functions) whose Newton matrix's static sparse LU
+#: with diagonal pivots costs below SPARSE_LU_GAIN of the dense LU's flops are
+#: solved by it (:meth:`_Emitter._sparse_lu`, issue 9); ``BONDGRAPH_SPARSE_LU=0``: never
+SPARSE_LU = os.environ.get("BONDGRAPH_SPARSE_LU", "1") != "0"
+SPARSE_LU_GAIN = 0.5
+SPARSE_LU_MIN = 4
+SPARSE_LU_MAX = 600
+#: a pivot below this times the largest diagonal magnitude takes the dense fallback
+SPARSE_LU_PIVOT = 1e-10
+#: tests: every pivot check fails at run time (the dense fallback is always taken)
+SPARSE_LU_FORCE_FALLBACK = False
 #: Functions whose program is estimated above CHUNK_STEPS statements are split
 #: into chunk functions of at most about CHUNK_LINES lines each (see
 #: :func:`_split_function`): each chunk keeps its temporaries in C locals, and
@@ -505,12 +517,18 @@ class _Emitter:
         for i, r in enumerate(b.residuals):
             L.append(f"{ind}work[{ro + i}] = {nm.expr(r)};")
         self._loop_tangents(b, ind, f"b{bid}", jo)
-        L.append(f"{ind}{{ int piv_[{n}]; int rc_ = bg_lu_solve({n}, work + {jo}, work + {ro}, piv_); "
-                 f"if (rc_) BG__FAIL({bid}, rc_ == 2 ? {_NAN_MATRIX} : {_SINGULAR}); }}")
+        sparse = self._sparse_lu(b, ind, bid, jo, ro)
+        if sparse is None:
+            L.append(f"{ind}{{ int piv_[{n}]; int rc_ = bg_lu_solve({n}, work + {jo}, work + {ro}, piv_); "
+                     f"if (rc_) BG__FAIL({bid}, rc_ == 2 ? {_NAN_MATRIX} : {_SINGULAR}); }}")
         tears = []
         for k, tv in enumerate(b.tears):
             tears.append(nm.fresh(tv))
-            self.define(tears[-1], f"0.0 - work[{ro + k}]", ind)
+            if sparse is None:
+                self.define(tears[-1], f"0.0 - work[{ro + k}]", ind)
+            else:
+                xs, ok = sparse
+                self.define(tears[-1], f"{ok} != 0.0 ? 0.0 - {xs[k]} : 0.0 - work[{ro + k}]", ind)
         second: dict = {}
 
         def again(m):
@@ -522,6 +540,104 @@ class _Emitter:
             else:
                 second[old] = nm.fresh(a.symbol)
                 self.define(second[old], _AGAIN.sub(again, text), ind)
+
+    def _sparse_lu(self, b: Block, ind: str, bid: int, jo: int, ro: int) -> tuple[list[str], str] | None:
+        """The LU of a flat linear block's Newton matrix over its static nonzeros (issue 9), or None.
+
+        Used when :data:`SPARSE_LU` is on, the block has at least
+        :data:`SPARSE_LU_MIN` tears, every row holds its own column, and the
+        static order of :func:`blocksolve.elimination` (least fill, diagonal
+        pivots) costs below :data:`SPARSE_LU_GAIN` of the dense LU's flops.  A
+        mechanism's block over the joint accelerations is the joint-space
+        inertia matrix up to sign, symmetric positive definite with the tree's
+        pattern: leaves first there is no fill-in and no diagonal pivot
+        vanishes (the 56-DOF robot: 14.8 k flops against 122 k).  The matrix
+        ``work[jo..]`` (row-major) and the residuals ``work[ro..]`` are read,
+        not changed; the elimination is written as ``const double`` locals
+        ``b<id>_s<kind><n>`` (a chunk boundary may fall anywhere in it).  Each
+        pivot must be finite and at least :data:`SPARSE_LU_PIVOT` times the
+        largest diagonal magnitude, and each solution entry finite, or the
+        same matrix is solved by the dense ``bg_lu_solve`` (partial pivoting)
+        instead, so that no block the dense solve accepts is refused.  Returns
+        the solution's names by tear (the tears are minus those) and the name
+        of the flag (nonzero: the sparse solution holds; zero: take
+        ``work[ro..]``).
+        """
+        n = b.size
+        masks = list(b.res_masks)
+        if not SPARSE_LU or n < SPARSE_LU_MIN or n > SPARSE_LU_MAX:
+            return None
+        if not all((masks[i] >> i) & 1 for i in range(n)):
+            return None
+        got = blocksolve.elimination(masks)
+        if got is None:
+            return None
+        steps, flops = got
+        dense = sum(m * (2 * m + 3) + 2 * m + 1 for m in range(n))
+        if flops >= SPARSE_LU_GAIN * dense or any(p != k for p, k, _b, _r in steps):
+            return None
+        L = self.lines
+        pre = f"b{bid}_s"
+        count = [0]
+
+        def new(kind: str, rhs: str) -> str:
+            count[0] += 1
+            name = f"{pre}{kind}{count[0]}"
+            self.define(name, rhs, ind)
+            return name
+
+        L.append(f"{ind}/* block {bid}: static sparse LU, diagonal pivots ({flops} flops, dense {dense}); "
+                 f"dense LU when a pivot is tiny or a value not finite */")
+        cur = {(i, k): f"work[{jo + i * n + k}]" for i in range(n) for k in range(n) if (masks[i] >> k) & 1}
+        rhs = {i: f"work[{ro + i}]" for i in range(n)}
+        diag = [cur[(i, i)] for i in range(n)]
+        scale = None
+        for j in range(0, n, 8):
+            part = [f"fabs({d})" for d in diag[j:j + 8]]
+            if scale is not None:
+                part.insert(0, scale)
+            text = part[0]
+            for q in part[1:]:
+                text = f"fmax({text}, {q})"
+            scale = new("sc", text)
+        small = "HUGE_VAL" if SPARSE_LU_FORCE_FALLBACK else new("th", f"{SPARSE_LU_PIVOT!r}*{scale}")
+        flag = [None]
+        pending: list[str] = []
+
+        def fold(last: bool = False) -> None:
+            while pending and (last or len(pending) >= 16):
+                part, pending[:] = pending[:16], pending[16:]
+                conds = " && ".join(part)
+                flag[0] = new("ok", f"{flag[0]} != 0.0 && {conds}" if flag[0] else conds)
+
+        inv = {}
+        for p, k, below, right in steps:
+            piv = cur[(p, k)]
+            pending.append(f"fabs({piv}) >= {small} && fabs({piv}) < HUGE_VAL")
+            inv[k] = new("ip", f"1.0/{piv}")
+            for i in below:
+                a_ik = cur.get((i, k))
+                if a_ik is None:
+                    continue
+                lik = new("l", f"{a_ik}*{inv[k]}")
+                for j in right:
+                    a_kj = cur.get((p, j))
+                    if a_kj is None:
+                        continue
+                    old = cur.get((i, j))
+                    cur[(i, j)] = new("u", f"{old} - {lik}*{a_kj}" if old is not None else f"-({lik}*{a_kj})")
+                rhs[i] = new("b", f"{rhs[i]} - {lik}*{rhs[p]}")
+            fold()
+        x: dict = {}
+        for p, k, below, right in reversed(steps):
+            terms = "".join(f" - {cur[(p, j)]}*{x[j]}" for j in right if (p, j) in cur)
+            x[k] = new("x", f"({rhs[p]}{terms})*{inv[k]}")
+            pending.append(f"fabs({x[k]}) < HUGE_VAL")
+            fold()
+        fold(last=True)
+        L.append(f"{ind}if ({flag[0]} == 0.0) {{ int piv_[{n}]; int rc_ = bg_lu_solve({n}, work + {jo}, "
+                 f"work + {ro}, piv_); if (rc_) BG__FAIL({bid}, rc_ == 2 ? {_NAN_MATRIX} : {_SINGULAR}); }}")
+        return [x[k] for k in range(n)], flag[0]
 
     def _loop_tangents(self, b: Block, ind: str, prefix: str, jo: int) -> None:
         """The Newton matrix of a linear block into ``work[jo..]``: :func:`emit_tangents` with loops.
