@@ -105,7 +105,7 @@ STACK_BLOCK = 32
 #: with diagonal pivots costs below SPARSE_LU_GAIN of the dense LU's flops are
 #: solved by it (:meth:`_Emitter._sparse_lu`, issue 9); ``BONDGRAPH_SPARSE_LU=0``: never
 SPARSE_LU = os.environ.get("BONDGRAPH_SPARSE_LU", "1") != "0"
-SPARSE_LU_GAIN = 0.5
+SPARSE_LU_GAIN = 0.3
 SPARSE_LU_MIN = 4
 SPARSE_LU_MAX = 600
 #: a pivot below this times the largest diagonal magnitude takes the dense fallback
