@@ -105,6 +105,7 @@ STACK_BLOCK = 32
 #: with diagonal pivots costs below SPARSE_LU_GAIN of the dense LU's flops are
 #: solved by it (:meth:`_Emitter._sparse_lu`, issue 9); ``BONDGRAPH_SPARSE_LU=0``: never
 SPARSE_LU = os.environ.get("BONDGRAPH_SPARSE_LU", "1") != "0"
+#: (the 56-DOF robot: 0.12, RHS 57-64 -> 44-48 us; the 18-DOF mobile_manipulator, 0.47, stays dense)
 SPARSE_LU_GAIN = 0.3
 SPARSE_LU_MIN = 4
 SPARSE_LU_MAX = 600
@@ -483,6 +484,9 @@ class _Emitter:
         variables at tears = 0 (a literal zero where the tear variable held
         0.0), the residuals and the Newton matrix in ``work``, the LU solve,
         tears ``0.0 - r``, and the inner variables again under new names.
+        A block whose pattern is sparse enough (:meth:`_sparse_lu`: the
+        56-DOF robot's) is solved by a static sparse LU instead, with the
+        dense LU as its run-time fallback.
         Tangent locals get the block number as prefix (``b<id>g<i>_<k>``,
         ``b<id>pd<k>``) so that blocks do not clash without braces.
         """
