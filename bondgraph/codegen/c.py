@@ -105,7 +105,7 @@ STACK_BLOCK = 32
 #: with diagonal pivots costs below SPARSE_LU_GAIN of the dense LU's flops are
 #: solved by it (:meth:`_Emitter._sparse_lu`, issue 9); ``BONDGRAPH_SPARSE_LU=0``: never
 SPARSE_LU = os.environ.get("BONDGRAPH_SPARSE_LU", "1") != "0"
-#: (the 56-DOF robot: 0.12, RHS 57-64 -> 44-48 us; the 18-DOF mobile_manipulator, 0.47, stays dense)
+#: (the 56-DOF robot: 0.12, bare RHS call 57-72 -> 38-46 us under load; the 18-DOF mobile_manipulator, 0.47, stays dense)
 SPARSE_LU_GAIN = 0.3
 SPARSE_LU_MIN = 4
 SPARSE_LU_MAX = 600
