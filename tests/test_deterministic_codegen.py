@@ -7,7 +7,9 @@ generates the programs of a few small models in subprocesses with different
 seeds and requires identical text.  Before the fix (bondgraph/equations.py:
 time derivatives, equation sorting and block tearing iterated sets) the C and
 NumPy source of pendulum2, bridge and urdf_tree changed with the seed;
-two_inertias did not (kept as a control).
+two_inertias did not (kept as a control).  bench_scale's 3-link chain split into
+small chunks covers the chunk plumbing: the sin/cos values shared across chunks were
+once numbered in set order (``c._shared_trig``).
 """
 from __future__ import annotations
 
@@ -24,7 +26,7 @@ SEEDS = ("0", "1", "2")
 
 # Run in each subprocess: build the models, print {model: sha256 of C, C without Jacobian, NumPy source}.
 SCRIPT = r'''
-import hashlib, json, sys
+import hashlib, json, os, re, sys
 import numpy as np
 import sympy as sp
 from bondgraph import load_model
@@ -112,6 +114,17 @@ for build in (pendulum2, bridge, two_inertias, urdf_tree):
     texts = [generate_c(system), generate_c(system, jacobian=False), generate_python(system).source]
     out[build.__name__] = [hashlib.sha256(t.encode()).hexdigest() for t in texts] + [
         kinds.count("block"), any(str(e.owner).startswith("dot(") for e in system.equations)]
+
+# bench_scale's 3-link chain split into chunks of 25 lines: the chunk plumbing and the sin/cos
+# values shared across chunks (computed once into work by the contract function)
+sys.path.insert(0, ROOT + "/tests/benchmarks")
+from bench_scale import build_chain
+os.environ["BONDGRAPH_C_CHUNK"] = "25"
+text = generate_c(compile_model(build_chain(3)), jacobian=False)
+del os.environ["BONDGRAPH_C_CHUNK"]
+assert text.count("int bg__derivatives_") > 2, "chain3 is not split into chunks"
+assert re.search(r"^    work\[\d+\] = (?:sin|cos)\(", text, re.M), "chain3 has no shared sin/cos"
+out["chain3_chunked"] = [hashlib.sha256(text.encode()).hexdigest()]
 print(json.dumps(out))
 '''
 
@@ -141,3 +154,8 @@ def test_models_cover_loops_and_derivative_causality(programs):
 def test_same_text_for_every_hash_seed(programs, model, which):
     texts = {seed: programs[seed][model][which] for seed in SEEDS}
     assert len(set(texts.values())) == 1, f"{model}: generated source differs across PYTHONHASHSEED {texts}"
+
+
+def test_same_chunked_c_for_every_hash_seed(programs):
+    texts = {seed: programs[seed]["chain3_chunked"][0] for seed in SEEDS}
+    assert len(set(texts.values())) == 1, f"chunked chain: generated C differs across PYTHONHASHSEED {texts}"

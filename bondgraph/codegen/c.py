@@ -1024,7 +1024,7 @@ def _shared_trig(chunks: list, base: int) -> tuple[list, list[str]]:
     """
     seen: dict = {}
     for i, items in enumerate(chunks):
-        for call in set(_TRIG.findall("\n".join(items))):
+        for call in dict.fromkeys(_TRIG.findall("\n".join(items))):  # first appearance: no hash order
             seen.setdefault(call, set()).add(i)
     shared = sorted((c for c, where in seen.items() if len(where) > 1), key=lambda c: min(seen[c]))
     if not shared:
