@@ -26,6 +26,11 @@ MAX_SUBPLOTS = 6
 SAVE_FORMATS = (".png", ".svg", ".pdf")
 
 _INDEXED = re.compile(r"^(.*)\[(\d+)\]$")
+#: height of one legend row at fontsize x-small, the space a panel keeps free of legend rows,
+#: and the width of one legend column beside the axes [inches]
+LEGEND_ROW_IN = 0.145
+LEGEND_MARGIN_IN = 0.45
+LEGEND_COLUMN_IN = 2.2
 
 
 def _figure(n_rows: int, interactive: bool):
@@ -118,8 +123,11 @@ def plot_result(result, names: Sequence[str] | None = None, path=None, title: st
         groups = [(None, names)]
     fig, axes = _figure(len(groups), interactive=path is None)
     longest = max((len(m) for _, m in groups), default=0)
-    if longest > 8:  # room for the legends beside the axes
-        fig.set_size_inches(8 + 2.2 * ((longest + 19) // 20), fig.get_size_inches()[1] + 0.12 * min(longest, 20))
+    rows = 20  # legend rows per column beside the axes
+    if longest > 8:  # room for the legends beside the axes, in as many columns as their panels' height needs
+        height = fig.get_size_inches()[1] + 0.12 * min(longest, 20)
+        rows = max(4, int((height / len(groups) - LEGEND_MARGIN_IN) / LEGEND_ROW_IN))
+        fig.set_size_inches(8 + LEGEND_COLUMN_IN * -(-longest // rows), height)
     t = result.time
     for ax, (unit, members) in zip(axes, groups):
         for n in members:
@@ -136,7 +144,7 @@ def plot_result(result, names: Sequence[str] | None = None, path=None, title: st
         if len(members) > 1 or unit or shared:
             if len(members) > 8:  # many signals: a legend beside the axes, in columns
                 ax.legend(loc="upper left", bbox_to_anchor=(1.01, 1.0), fontsize="x-small", frameon=False,
-                          ncol=(len(members) + 19) // 20)
+                          ncol=-(-len(members) // rows))
             else:
                 ax.legend(loc="best", fontsize="small", frameon=False)
     axes[-1].set_xlabel("time [s]")

@@ -282,3 +282,31 @@ def test_default_plot_of_a_small_model_leaves_out_component_outputs_it_repeats(t
         result = simulate(compile_model(load_model(path)), 0.2, backend="numpy")
         fig = result.plot(path=tmp_path / (path.stem + ".png"))
         assert sorted(ln.get_label() for ax in fig.axes for ln in ax.get_lines()) == want
+
+
+def test_many_signals_get_legends_that_stay_inside_the_figure(tmp_path):
+    """Five panels of 1-19 signals (the 18-DOF PD robot's outputs by unit): every legend
+    is drawn inside the figure, in more columns where a panel is too short for one column.
+    Before, each legend took up to 20 rows whatever its panel's height, and the last ones
+    ran past the bottom of the figure."""
+    from bondgraph.simulate import SimulationResult
+
+    t = np.linspace(0.0, 1.0, 50)
+    counts = {"m": 2, "rad": 19, "m/s": 1, "rad/s": 19, "N*m": 18}
+    signals, units = {}, {}
+    for unit, n in counts.items():
+        for k in range(n):
+            name = f"{unit.replace('/', '_').replace('*', '')}_{k}"
+            signals[name] = np.sin(t * (k + 1))
+            units[name] = unit
+    result = SimulationResult(t, signals, [], list(signals), {"units": units})
+    fig = result.plot(path=tmp_path / "many.png")
+    fig.canvas.draw()
+    renderer = fig.canvas.get_renderer()
+    box = fig.bbox
+    for ax in fig.axes:
+        legend = ax.get_legend()
+        assert legend is not None
+        lb = legend.get_window_extent(renderer)
+        assert lb.y0 >= box.y0 - 1 and lb.y1 <= box.y1 + 1, (ax.get_ylabel(), lb, box)
+        assert lb.x1 <= box.x1 + 1, (ax.get_ylabel(), lb, box)
