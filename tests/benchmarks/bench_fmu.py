@@ -68,7 +68,13 @@ FMPy's loop, termination; the FMU is extracted once before), in wall-clock
 and in CPU time of this process (``time.process_time``: the machine is
 shared).  The solver statistics (accepted and rejected steps, evaluations of
 the model's derivatives) come from the FMU's ``logCalls`` message at
-``fmi2Terminate``.  ``--me`` adds a Model Exchange run (FMPy's CVode) of
+``fmi2Terminate``.  ``--breakdown`` splits the CPU time into ``fmi2DoStep``
+(the embedded solver and the model C), FMPy's recording of the outputs
+(``Recorder.sample``: ``fmi2GetReal`` and FMPy's Python around it) and the
+rest (instantiation, FMPy's loop).  ``--outputs model`` records only the
+top-level model's own outputs (names without a dot), ``--outputs q`` only the
+joint angles, instead of every output (FMPy's default).  Note that FMPy's
+default output interval gives 1000 points for a 5 s run and 500 for 10 s.  ``--me`` adds a Model Exchange run (FMPy's CVode) of
 ``--me-stop`` seconds.
 
 These are measurements, not tests: the machines are shared and noisy.
@@ -304,28 +310,83 @@ SETTINGS = {
 }
 
 
-def run_robot(unzip: str, md, table, fmi_type: str, stop: float, start_values=None):
-    """(wall s, CPU s, solver statistics text, result) of one fmpy run of the extracted FMU."""
-    from fmpy import instantiate_fmu
-
+def recorded_outputs(md, which: str = "all") -> list[str]:
+    """The outputs FMPy records: ``all`` (every ``causality="output"``), ``model`` (the top-level
+    model's own, names without a dot: the 18-DOF PD robot's 57 of 220) or ``q`` (the joint angles
+    ``q_*`` only, which the ``ctl`` check needs)."""
     outs = [v.name for v in md.modelVariables if v.causality == "output"]
+    if which == "model":
+        return [n for n in outs if "." not in n]
+    if which == "q":
+        return [n for n in outs if n.startswith("q_")]
+    return outs
+
+
+#: CPU seconds of the last :func:`run_robot`: inside ``fmi2DoStep`` (the embedded solver and the model
+#: C), inside FMPy's ``Recorder.sample`` (``fmi2GetReal`` of the recorded outputs and FMPy's Python
+#: around it) and the points recorded
+BREAKDOWN: dict = {}
+
+
+def run_robot(unzip: str, md, table, fmi_type: str, stop: float, start_values=None, outputs: str = "all"):
+    """(wall s, CPU s, solver statistics text, result) of one fmpy run of the extracted FMU.
+
+    Also fills :data:`BREAKDOWN` (CPU time in ``doStep`` and in the recorder; the
+    wrappers that measure it cost about 1 us per call)."""
+    from fmpy import instantiate_fmu
+    import fmpy.simulation as fsim
+
+    outs = recorded_outputs(md, outputs)
     messages: list[str] = []
 
     def logger(_env, _name, _status, _category, message):
         messages.append(message.decode() if isinstance(message, bytes) else str(message))
 
+    spent = {"doStep": 0.0, "sample": 0.0, "points": 0}
+    original_sample = fsim.Recorder.sample
+
+    def timed_sample(self, t, force=False):
+        c = time.process_time()
+        original_sample(self, t, force)
+        spent["sample"] += time.process_time() - c
+        spent["points"] += 1
+
     w0, c0 = time.perf_counter(), time.process_time()
     fmu = instantiate_fmu(unzip, md, fmi_type=fmi_type, logger=logger)
-    res = simulate_fmu(unzip, fmi_type=fmi_type, stop_time=stop, input=table, output=outs,
-                       start_values=start_values or {}, fmu_instance=fmu, model_description=md,
-                       terminate=False)
+    if fmi_type == "CoSimulation":
+        original_step = fmu.doStep
+
+        def timed_step(*args, **kwargs):
+            c = time.process_time()
+            out = original_step(*args, **kwargs)
+            spent["doStep"] += time.process_time() - c
+            return out
+
+        fmu.doStep = timed_step
+    fsim.Recorder.sample = timed_sample
+    try:
+        res = simulate_fmu(unzip, fmi_type=fmi_type, stop_time=stop, input=table, output=outs,
+                           start_values=start_values or {}, fmu_instance=fmu, model_description=md,
+                           terminate=False)
+    finally:
+        fsim.Recorder.sample = original_sample
     if fmi_type == "CoSimulation":
         fmu.setDebugLogging(True, ["logCalls"])
     fmu.terminate()
     fmu.freeInstance()
     wall, cpu = time.perf_counter() - w0, time.process_time() - c0
     stats = next((m.split(": ", 1)[1] for m in reversed(messages) if "accepted steps" in m), "")
+    BREAKDOWN.clear()
+    BREAKDOWN.update(spent, outputs=len(outs), cpu=cpu)
     return wall, cpu, stats, res
+
+
+def breakdown_text() -> str:
+    """``BREAKDOWN`` as text: CPU in doStep, in recording, the rest (instantiation, FMPy's loop)."""
+    b = BREAKDOWN
+    rest = b["cpu"] - b["doStep"] - b["sample"]
+    return (f"CPU {b['cpu'] * 1e3:.0f} ms = doStep {b['doStep'] * 1e3:.0f} + recording {b['sample'] * 1e3:.0f} "
+            f"({b['outputs']} outputs x {b['points']} points) + rest {rest * 1e3:.0f}")
 
 
 def _export_timed(system, path: str, cache: Path) -> tuple[float, float, int]:
@@ -395,7 +456,9 @@ def main_robots(args) -> None:
                 if args.me:
                     runs.append(("ME (CVode, default tol)", "ModelExchange", args.me_stop, None))
                 for label, fmi_type, stop, sv in runs:
-                    wall, cpu, stats, res = run_robot(unzip, md, table, fmi_type, stop, sv)
+                    wall, cpu, stats, res = run_robot(unzip, md, table, fmi_type, stop, sv, args.outputs)
+                    if args.breakdown:
+                        stats = f"{stats}; {breakdown_text()}"
                     if case == "ctl" and name.endswith("_pd") and fmi_type == "CoSimulation" and not args.no_check:
                         stats = f"{stats}; {check_ctl(name, res, stop)}"
                     rows.append((name, dof, nx, build, case, label, stop / wall, stop / cpu, stats))
@@ -426,6 +489,11 @@ def main() -> None:
     ap.add_argument("--settings", nargs="*", default=["dopri5", "dop853", "dop853-1e-6"],
                     choices=sorted(SETTINGS), help="with --robots: Co-Simulation solver settings")
     ap.add_argument("--stop", type=float, default=10.0, help="with --robots: CS run [s] (10)")
+    ap.add_argument("--outputs", choices=["all", "model", "q"], default="all",
+                    help="with --robots: the outputs FMPy records (all: every output, FMPy's default; "
+                         "model: the top-level model's own, names without a dot; q: the joint angles)")
+    ap.add_argument("--breakdown", action="store_true",
+                    help="with --robots: print the CPU time in fmi2DoStep, in FMPy's recording and the rest")
     ap.add_argument("--me", action="store_true", help="with --robots: also a Model Exchange run")
     ap.add_argument("--me-stop", type=float, default=2.0, help="with --robots: ME run [s] (2)")
     args = ap.parse_args()
