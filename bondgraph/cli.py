@@ -947,12 +947,17 @@ def cmd_crosscheck(args, progress: Progress) -> int:
     out = (_output_path(args.plot, sources, "--plot", (".png", ".svg", ".pdf"))
            if args.plot is not None else None)
     model = _load(path, progress, top=args.top)
-    system = _compile(model, progress)
     from .crosscheck import crosscheck_chain
     from .reference import finger_model
+    from .robot_crosscheck import chain_contract, check_contract
 
     with progress.step("loading the Lagrange reference"):
         ref = finger_model(args.reference)
+    want_in, want_out = chain_contract(ref.n)  # before the (long) compile
+    check_contract(model, inputs=want_in, outputs=want_out, command="crosscheck",
+                   contract=f"a serial chain of {ref.n} joints (the reference's), with torques as inputs "
+                            f"and joint angles [rad] and rates [rad/s] as outputs")
+    system = _compile(model, progress)
     flow_system = None
     efforts = [e.strip() for e in (args.efforts or "").split(",") if e.strip()]
     if args.flow is not None:

@@ -71,6 +71,9 @@ __all__ = [
     "output_name",
     "velocity_output_name",
     "joint_coefficient",
+    "check_contract",
+    "chain_contract",
+    "robot_contract",
 ]
 
 #: coefficients c of q_d = c t^2 (thesis 3.2.7.2) by joint name without the ``q_`` prefix
@@ -108,6 +111,123 @@ def velocity_output_name(coordinate: str) -> str:
     if coordinate.startswith("q_"):
         return "w_" + coordinate[2:]
     raise SimulationError(f"no velocity output for the coordinate '{coordinate}'")
+
+
+# ------------------------------------------------------------------ contract
+def _unit_of(name: str) -> str:
+    """The unit a contract signal carries (for messages)."""
+    if name.startswith("tau"):
+        return "N*m"
+    if name in ("x_c", "y_c"):
+        return "m"
+    if name.startswith(("w", "omega_")):
+        return "rad/s"
+    return "rad"
+
+
+def _ranges(names: Sequence[str]) -> str:
+    """``q1..q4`` for a run of names that differ only in a trailing number, else a list."""
+    groups: list[list] = []
+    for n in names:
+        m = re.fullmatch(r"(.*?)(\d+)", n)
+        if groups and m and groups[-1][0] == m.group(1) and groups[-1][2] + 1 == int(m.group(2)):
+            groups[-1][2] += 1
+            continue
+        groups.append([m.group(1), int(m.group(2)), int(m.group(2))] if m else [n, None, None])
+    out = []
+    for stem, lo, hi in groups:
+        if lo is None:
+            out.append(stem)
+        elif lo == hi:
+            out.append(f"{stem}{lo}")
+        else:
+            out.append(f"{stem}{lo}..{stem}{hi}")
+    return ", ".join(out)
+
+
+def _short_list(names: Sequence[str], limit: int = 16) -> str:
+    if not names:
+        return "none"
+    more = f", ... (+{len(names) - limit} more)" if len(names) > limit else ""
+    return ", ".join(names[:limit]) + more
+
+
+def _part_output(missing: str, outputs: Sequence[str]) -> str | None:
+    """An output of a part that could carry ``missing`` (``q1`` -> ``finger.q[1]``), or None."""
+    m = re.fullmatch(r"(.*?)_?(\d+)", missing)
+    tails = {"." + missing}
+    if m:
+        tails |= {f".{m.group(1)}[{m.group(2)}]", f".{m.group(1)}{m.group(2)}"}
+    hits = [o for o in outputs if "." in o and any(o.endswith(t) for t in tails)]
+    return min(hits, key=lambda o: (o.count("."), len(o))) if hits else None
+
+
+def check_contract(model, *, inputs: Sequence[str], outputs: Sequence[str], command: str,
+                   contract: str) -> None:
+    """Raise one located :class:`SimulationError` listing every contract signal the model lacks.
+
+    ``model`` is a :class:`~bondgraph.model.Model` or a compiled
+    :class:`~bondgraph.equations.EquationSystem` (its ``model`` gives the
+    place).  Each missing input or output is an error at the model's
+    declaration (``file:line:col``), with a did-you-mean among the model's own
+    signals or a part's output to export; a note says what the command
+    expects (``contract``) and which inputs and outputs the model has.
+    """
+    import dataclasses
+    import difflib
+
+    from .errors import Diagnostic
+
+    src = getattr(model, "model", None) if isinstance(model, EquationSystem) else model
+    if isinstance(model, EquationSystem):
+        have_in, have_out = list(model.input_names), list(model.output_names)
+    else:
+        have_in, have_out = list(model.inputs), list(model.outputs)
+    name = getattr(model, "name", "model")
+    span = getattr(src, "span", None)
+    quiet = dataclasses.replace(span, text="") if span is not None else None  # quote the line once
+    own_out = [o for o in have_out if "." not in o]
+    diags = []
+    for kind, want, have, own in (("input", inputs, have_in, have_in), ("output", outputs, have_out, own_out)):
+        missing = [n for n in want if n not in have]
+        if not missing:
+            continue
+        if len(missing) > 4:
+            listed = _ranges(missing)
+        else:
+            items = []
+            for n in missing:
+                close = difflib.get_close_matches(n, [o for o in own if o not in want], n=1, cutoff=0.6)
+                part = _part_output(n, have) if kind == "output" else None
+                if close:
+                    items.append(f"'{n}' (did you mean '{close[0]}'?)")
+                elif part:
+                    items.append(f"'{n}' (add `output {n} [{_unit_of(n)}] = {part}`)")
+                else:
+                    items.append(f"'{n}'")
+            listed = ", ".join(items)
+        plural = "s" if len(missing) > 1 else ""
+        diags.append(Diagnostic(f"model '{name}' has no {kind}{plural} {listed}, which `{command}` needs",
+                                quiet if diags else span, "error", name))
+    if not diags:
+        return
+    diags.append(Diagnostic(f"`{command}` expects {contract}: inputs {_ranges(inputs)}; outputs "
+                            f"{_ranges(outputs)}. The model has inputs {_short_list(have_in)}; "
+                            f"outputs {_short_list(own_out)}", quiet, "note", name))
+    raise SimulationError(diagnostics=diags)
+
+
+def chain_contract(n: int) -> tuple[list[str], list[str]]:
+    """(inputs, outputs) of a torque-driven chain for :mod:`bondgraph.crosscheck`: tau_i; q_i, w_i."""
+    return ([f"tau{i + 1}" for i in range(n)],
+            [f"q{i + 1}" for i in range(n)] + [f"w{i + 1}" for i in range(n)])
+
+
+def robot_contract(ref) -> tuple[list[str], list[str]]:
+    """(inputs, outputs) a robot needs for its reference: the torques; coordinates and rates."""
+    velocities = list(getattr(ref, "velocity_names", None)
+                      or [velocity_output_name(n) for n in ref.coordinate_names if n not in POSE])
+    return list(ref.input_names), [output_name(n) for n in ref.coordinate_names] + velocities
 
 
 # ------------------------------------------------------------------ references
@@ -359,6 +479,9 @@ class RobotMap:
         self.coordinate_names = list(ref.coordinate_names)
         self.reduced_names = [n for n in self.coordinate_names if n not in POSE]
         outs = system.output_names
+        want_in, want_out = robot_contract(ref)
+        check_contract(system, inputs=want_in, outputs=want_out, command="crosscheck --robot",
+                       contract="the names of the robot contract (robots/*.bg) for its reference")
         self.q_out = [self._output(output_name(n)) for n in self.coordinate_names]
         #: the outputs of zeta: the reference's velocity names (omega_r, omega_l, w_w1 ...)
         self.velocity_names = list(getattr(ref, "velocity_names", None)
@@ -733,9 +856,14 @@ def cli_crosscheck(args, progress, *, load, compile_, output_path, backend: str,
     sources = [path] + ([args.reference] if args.reference else [])
     out = (output_path(args.plot, sources, "--plot", (".png", ".svg", ".pdf"))
            if args.plot is not None else None)
-    system = compile_(load(path, progress, top=args.top), progress)
+    model = load(path, progress, top=args.top)
     with progress.step("loading the Lagrange reference"):
         ref = load_reference(spec, args.reference)
+    want_in, want_out = robot_contract(ref)  # before the (long) compile
+    check_contract(model, inputs=want_in, outputs=want_out, command=f"crosscheck --robot {args.robot}",
+                   contract=f"the names of the robot contract (robots/{spec.file}) for its "
+                            f"{len(ref.input_names)}-DOF reference")
+    system = compile_(model, progress)
     rep = crosscheck_robot(system, ref, n_points=args.points, backend=backend, closed=not args.no_closed_loop,
                            progress=None if progress.quiet else progress.note)
     print(f"crosscheck of '{system.name}' ({Path(path).name}, {len(ref.input_names)} DOF) against the "
