@@ -206,6 +206,29 @@ def test_finger_urdf_matches_the_lagrange_reference():
     _compare(robot, names, ref.mass_matrix, ref.gravity, seed=1)
 
 
+def test_urdf_of_a_model_after_causality_assignment():
+    """urdf_tree works on a model that went through assign_causality (which leaves
+    virtual bonds of generalised velocities on its junctions), and on the CausalGraph
+    and the EquationSystem themselves: the same tree, still matching the reference."""
+    from bondgraph.causality import assign_causality
+    from bondgraph.equations import derive_equations
+    from bondgraph.export.urdf import urdf_tree
+
+    table = random_chain(3, 7)
+    model = load_model(BG / "urdf_tree.bg", data={"A": table})
+    before = export_urdf(model)
+    cg = assign_causality(model)
+    assert cg.virtual, "the case needs generalised velocities (virtual bonds on junctions)"
+    for obj in (model, cg, derive_equations(cg)):
+        assert export_urdf(obj) == before, type(obj).__name__
+    assert len(urdf_tree(cg).bodies) == 4  # the base and three links
+    ref = LagrangeModel.from_dict(table)
+    _compare(UrdfRobot(export_urdf(cg)), [f"tr_q_{i}" for i in range(1, 4)], ref.mass_matrix,
+             ref.gravity, seed=6)
+    with pytest.raises(ExportError, match="cannot recover a URDF tree from a dict"):
+        urdf_tree({})
+
+
 def _finger_reference(k: int) -> LagrangeModel:
     hand = json.loads((DATA / "hand.json").read_text())
     finger = json.loads(Path(FINGER_JSON).read_text())

@@ -140,6 +140,24 @@ def _domain(b: Bond) -> str | None:
     return None
 
 
+def _bonds(el: Element) -> list:
+    """The bonds of ``el`` in the model, without the virtual ones (index -1) that
+    :func:`~bondgraph.causality.assign_causality` leaves on junctions for Karnopp's
+    generalised velocities: those belong to the causal graph, not to the mechanism."""
+    return [b for b in el.bonds if b.index >= 0]
+
+
+def _as_model(obj) -> Model:
+    """The flat graph of a Model, a CausalGraph or an EquationSystem (they hold it as ``.model``)."""
+    if isinstance(obj, Model):
+        return obj
+    inner = getattr(obj, "model", None)
+    if isinstance(inner, Model):
+        return inner
+    raise ExportError(f"cannot recover a URDF tree from a {type(obj).__name__}: give a Model "
+                      "(bondgraph.load_model), a CausalGraph (assign_causality) or an EquationSystem")
+
+
 def _fail(message: str, where=None):
     span = getattr(where, "span", None) if where is not None else None
     raise ExportError(message, span=span)
@@ -378,7 +396,7 @@ class _Builder:
                 self.two_port(el)
 
     def junction(self, el: Element) -> None:
-        bonds = el.bonds
+        bonds = _bonds(el)
         known = [b for b in bonds if b.index in self.labels]
         if not known:
             return
@@ -417,15 +435,15 @@ class _Builder:
         """Every bond of a 0-junction is known: their flows must add up to zero."""
         rates = set().union(*[set(bd.mobile) for bd in self.bodies if bd.mobile])
         if any(self.labels[b.index].body is None and set(self.labels[b.index].c) & rates
-               for b in el.bonds):
+               for b in _bonds(el)):
             return   # the mobile root's own rates: (3.28) itself, which defines the root
         try:
-            labs = self.common([self.labels[b.index] for b in el.bonds])
+            labs = self.common([self.labels[b.index] for b in _bonds(el)])
         except ExportError:
             labs = None
         if labs is not None:
             tot = _Label(labs[0].body, 0 * labs[0].A, {})
-            for b, lab in zip(el.bonds, labs):
+            for b, lab in zip(_bonds(el), labs):
                 s = 1.0 if b.points_into(el) else -1.0
                 tot.A = tot.A + s * lab.A
                 for j, v in lab.c.items():
@@ -463,7 +481,7 @@ class _Builder:
     # --------------------------------------------------------------- seeds
     def seed(self) -> None:
         els = list(self.m.elements.values())
-        base = [e for e in els if e.kind == "Sf" and e.dim == 3 and e.bonds
+        base = [e for e in els if e.kind == "Sf" and e.dim == 3 and _bonds(e)
                 and (e.domain or e.ports[0].domain) in ("rot3", "trans3")]
         zero = {e.name: np.abs(self.num.matrix(e, "value")).max() < TOL for e in base}
         for e in base:
@@ -482,7 +500,7 @@ class _Builder:
         for e, A in ((rot, np.hstack([np.eye(3), np.zeros((3, 3))])),
                      (lin, np.hstack([np.zeros((3, 3)), np.eye(3)]))):
             for x in e:   # the base's (zero) twist, whatever the bond's direction
-                self.assign(x.bonds[0], _Label(0, A, {}), x)
+                self.assign(_bonds(x)[0], _Label(0, A, {}), x)
         self.run()
         for el in els:
             if el.kind != "TF" or el.value is None or el.value.shape != (3, 1):
@@ -502,7 +520,7 @@ def _integrator_of(model: Model, b: "_Builder", jt: UrdfJoint):
     rate on the leader's rate, or (None, 0)."""
     b1 = jt.element.ports[0].bond
     drive = b1.tail.element if b1.head.element is jt.element else b1.head.element
-    bonds = {bd.flow[0]: bd for bd in [b1] + drive.bonds if bd.dim == 1}
+    bonds = {bd.flow[0]: bd for bd in [b1] + _bonds(drive) if bd.dim == 1}
     for it in model.integrators.values():
         bd = bonds.get(it.expr) if isinstance(it.expr, sp.Symbol) else None
         lab = b.labels.get(bd.index) if bd is not None else None
@@ -512,7 +530,13 @@ def _integrator_of(model: Model, b: "_Builder", jt: UrdfJoint):
 
 
 def urdf_tree(model: Model) -> UrdfTree:
-    """Recover the kinematic and inertial tree of ``model`` (see the module docstring)."""
+    """Recover the kinematic and inertial tree of ``model`` (see the module docstring).
+
+    ``model`` may also be the :class:`~bondgraph.causality.CausalGraph` or the
+    :class:`~bondgraph.equations.EquationSystem` of a model: the tree is that
+    of its flat graph, the same before and after causality assignment.
+    """
+    model = _as_model(model)
     b = _Builder(model)
     b.seed()
     if len(b.bodies) == 1 and b.joints and not b.fixed:
@@ -533,9 +557,9 @@ def urdf_tree(model: Model) -> UrdfTree:
     wheel_parts = []
     # inertias and forces
     for el in model.elements.values():
-        if el.kind not in ("I", "Se") or not el.bonds:
+        if el.kind not in ("I", "Se") or not _bonds(el):
             continue
-        bond = el.bonds[0]
+        bond = _bonds(el)[0]
         lab = b.labels.get(bond.index)
         if lab is None:
             if el.kind == "I" and el.dim == 3:
@@ -651,7 +675,7 @@ def _wheels(model: Model, b: _Builder, mob: int, parts: list) -> None:
                 continue
             x = float(lab.c[k][0])
             val = float(b.num.matrix(el, "inertance")[0, 0])
-            dom = el.domain or el.ports[0].domain or _domain(el.bonds[0])
+            dom = el.domain or el.ports[0].domain or _domain(_bonds(el)[0])
             if dom == "rotational":
                 spin += val * (x / rho) ** 2
             elif dom == "translational":
@@ -916,7 +940,7 @@ def render_urdf(tree: UrdfTree, source: str = "") -> str:
 
 def export_urdf(model: Model, source: str = "") -> str:
     """The URDF text of ``model``'s kinematic and inertial tree."""
-    return render_urdf(urdf_tree(model), source)
+    return render_urdf(urdf_tree(_as_model(model)), source)
 
 
 def write_urdf(model: Model, path, *, inputs=(), source: str = "") -> list:
@@ -924,6 +948,6 @@ def write_urdf(model: Model, path, *, inputs=(), source: str = "") -> list:
     returns the warnings (also written as comments)."""
     from ..fileio import write_text
 
-    tree = urdf_tree(model)
+    tree = urdf_tree(_as_model(model))
     write_text(path, render_urdf(tree, source), inputs=inputs, option="-o")
     return list(tree.warnings)
