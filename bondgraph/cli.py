@@ -851,7 +851,7 @@ def cmd_simulate(args, progress: Progress) -> int:
     columns = list(system.state_names) + [n for n in system.output_names if n not in system.state_names]
     columns += [r for r in record if r not in columns]
     if out_csv is not None:
-        result.to_csv(out_csv, columns=columns, inputs=sources)
+        result.to_csv(out_csv, columns=columns, inputs=sources, units=args.csv_header == "units")
         progress.note(f"wrote {out_csv} ({len(result.time)} rows, {len(columns) + 1} columns)")
     if out_plot is not None:
         with progress.step("plotting"):
@@ -1041,7 +1041,8 @@ def build_parser() -> argparse.ArgumentParser:
     p = add("simulate", "simulate a model; write CSV and/or a plot",
             "Simulate FILE from t=0 to --stop. Without --output, prints the final values of the "
             "states and outputs. The CSV has a 'time' column, one column per state (named by "
-            "instance path, e.g. motor.L.p) and one per declared output (named by the output). "
+            "instance path, e.g. motor.L.p) and one per declared output (named by the output), "
+            "each with its unit in brackets ('time [s]', 'motor.L.p [V*s]', 'v_C [V]'). "
             "Existing output files are overwritten; the model file never is.\n\n"
             "examples:\n"
             "  bondgraph simulate rc.bg --stop 1 --input U='12*(t>0.1)' --output rc.csv\n"
@@ -1065,6 +1066,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="override the initial value of a state, by state name (Cc.q=1e-6) or by "
                         "element (Cc=1e-6); repeatable")
     p.add_argument("-o", "--output", metavar="OUT.csv", help="write the results as CSV (overwritten)")
+    p.add_argument("--csv-header", choices=("units", "names"), default="units",
+                   help="CSV column names: 'units' (default) adds the unit, as in 'time [s]' and "
+                        "'v_C [V]'; 'names' writes the signal names alone")
     p.add_argument("--plot", metavar="OUT.png", help="plot the outputs (or states) to a .png, .svg or .pdf file")
     p.add_argument("--record", action="append", metavar="VAR",
                    help="also record a bond effort or flow by name (e.g. motor.Lar.f, b12.e); repeatable; "

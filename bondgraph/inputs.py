@@ -23,6 +23,7 @@ from __future__ import annotations
 import csv
 import io
 import math
+import re
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -163,6 +164,18 @@ def read_input_table(path, input_names: Sequence[str] | None = None) -> dict[str
     cols = [c.strip().strip('"').strip() for c in header]
     if cols and cols[0].startswith("#"):
         cols[0] = cols[0][1:].strip()
+    for k, c in enumerate(cols):  # `U [V]`, as `bondgraph simulate -o` writes them: the column U
+        m = re.fullmatch(r"(.*?)\s*\[([^\[\]]*)\]", c)
+        if m and m.group(1) and (m.group(1) == "time" or input_names is None or m.group(1) in input_names):
+            from .lang.units import UnitError, parse_unit
+            try:
+                si = parse_unit(m.group(2)).factor == 1.0
+            except UnitError as e:
+                raise _cell_error(name, text, hline, k, f"column '{c}': {e}") from None
+            if not si:
+                raise _cell_error(name, text, hline, k, f"column '{c}': the numbers of a table are read "
+                                  f"in SI units; convert the column to SI and name its unit so")
+            cols[k] = m.group(1)
     seen: dict[str, int] = {}
     for k, c in enumerate(cols):
         if not c:

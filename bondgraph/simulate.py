@@ -105,7 +105,8 @@ class SimulationResult:
                 cols.append(n)
         return cols
 
-    def to_csv(self, path, columns: Sequence[str] | None = None, *, inputs: Sequence = ()) -> None:
+    def to_csv(self, path, columns: Sequence[str] | None = None, *, inputs: Sequence = (),
+               units: bool | Mapping[str, str] = False) -> None:
         """Write ``time`` and the ``columns`` (default: all) as CSV.
 
         A file name is written atomically (a temporary file renamed into
@@ -113,6 +114,14 @@ class SimulationResult:
         leaves the previous file intact.  ``inputs`` are files the output must
         not be (a hard link to the model is refused); a file object is written
         directly.
+
+        ``units``: False (the default) names each column by its signal alone;
+        True takes the units from ``info["units"]`` (``{name: unit}``, as
+        ``bondgraph simulate`` sets it), a mapping gives them.  A column
+        with a unit is then named ``name [unit]`` (``time [s]``, ``v_C [V]``);
+        a column without one keeps its bare name.  The file stays one header
+        line and numbers, so ``pandas.read_csv``, ``numpy.loadtxt(skiprows=1)``
+        and spreadsheets read it as before.
         """
         import os
 
@@ -120,7 +129,13 @@ class SimulationResult:
 
         cols = list(columns) if columns else self.columns()
         data = np.column_stack([self.time] + [self.signals[c] for c in cols])
-        header = ",".join(["time"] + cols)
+        if units is True:
+            units = self.info.get("units") or {}
+        names = ["time"] + cols
+        if units:
+            units = {"time": "s", **dict(units)}
+            names = [f"{n} [{units[n]}]" if units.get(n) else n for n in names]
+        header = ",".join(_csv_cell(n) for n in names)
         if not isinstance(path, (str, os.PathLike)):
             np.savetxt(path, data, delimiter=",", header=header, comments="", fmt="%.12g")
             return
@@ -140,6 +155,13 @@ class SimulationResult:
         from .plotting import plot_result
 
         return plot_result(self, names=names, path=path, title=title)
+
+
+def _csv_cell(text: str) -> str:
+    """A header cell, quoted (RFC 4180) when it holds a comma, a quote or a line break."""
+    if any(ch in text for ch in ',"\r\n'):
+        return '"' + text.replace('"', '""') + '"'
+    return text
 
 
 # ------------------------------------------------------------------ backends

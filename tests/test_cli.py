@@ -9,6 +9,7 @@ import csv
 import json
 import math
 import os
+import re
 import subprocess
 import sys
 import xml.etree.ElementTree as ET
@@ -38,9 +39,10 @@ def run(*args, cwd=None, env_extra=None, timeout=180):
 
 
 def read_csv(path):
+    """(header, columns) with the signal names: the units of `name [unit]` headers dropped."""
     with open(path, newline="") as fh:
         rows = list(csv.reader(fh))
-    header = rows[0]
+    header = [re.sub(r" \[[^\[\]]*\]$", "", h) for h in rows[0]]
     data = np.array([[float(x) for x in r] for r in rows[1:]])
     return header, {h: data[:, k] for k, h in enumerate(header)}
 

@@ -175,7 +175,7 @@ def steady_state(U, Ra, Km, Bm, kr, B, **_):
 def read_csv(path):
     with open(path, newline="") as fh:
         rows = list(csv.DictReader(fh))
-    return {k: [float(r[k]) for r in rows] for k in rows[0]}
+    return {k.split(" [")[0]: [float(r[k]) for r in rows] for k in rows[0]}  # "i [A]" -> i
 
 
 @pytest.fixture(scope="module")
