@@ -420,6 +420,9 @@ class Elaborator:
         self.outputs: dict[str, tuple] = {}
         self.sensors: list[Sensor] = []
         self.placeholders: dict[sp.Symbol, Any] = {}
+        #: the instance whose arguments are being evaluated: (scope, name, refs); refs maps the
+        #: text of each reference to the instance's own signals (``mm.ub.q[1]``) to (symbol, expr)
+        self.pending_self: tuple | None = None
         self.ports: list[PortInfo] = []
         self.inst_stack: list[str] = []
         self.n_instances = 0
@@ -1189,16 +1192,21 @@ class Elaborator:
             self.fail("a component instance has no type annotation", st.type.span)
         args = {}
         failed = set()  # written, but their value is an error already reported
-        for a in st.args or ():
-            if a.name in args:
-                self.error(f"argument '{a.name}' given twice", a.span)
-                continue
-            try:
-                v, d = self.eval(a.expr, scope)
-            except _Fail:
-                failed.add(a.name)
-                continue
-            args[a.name] = (a, v, d)
+        refs: dict = {}  # arguments that read the instance's own signals (feedback written inline)
+        outer, self.pending_self = self.pending_self, (scope, name, refs)
+        try:
+            for a in st.args or ():
+                if a.name in args:
+                    self.error(f"argument '{a.name}' given twice", a.span)
+                    continue
+                try:
+                    v, d = self.eval(a.expr, scope)
+                except _Fail:
+                    failed.add(a.name)
+                    continue
+                args[a.name] = (a, v, d)
+        finally:
+            self.pending_self = outer
         if name in scope.members or name in scope.ports or any(name in m for m in scope.values.maps[:-1]):
             self._declare_member(scope, name, None, st.name.span, "instance")
             raise _Fail()
@@ -1209,6 +1217,8 @@ class Elaborator:
         for a in failed:  # bound in the text: not "left unbound" (no cascade of errors)
             child.free_inputs.pop(a, None)
         scope.members[name] = child
+        if refs:
+            self._resolve_self_refs(scope, name, refs)
 
     def st_Connect(self, st: ast.Connect, scope: Scope, args) -> None:
         ends = []
@@ -1593,8 +1603,72 @@ class Elaborator:
 
     def eval(self, e: ast.Expr, scope: Scope):
         """Evaluate an expression to ``(value, dimension)``."""
+        pending = self.pending_self
+        if pending is not None and pending[0] is scope and isinstance(e, (ast.Name, ast.Attr, ast.Index, ast.Call)):
+            text = self._self_ref_text(e, scope, pending[1])
+            if text == pending[1]:
+                self.fail(f"'{text}' is the instance being declared, not a value; an argument can read "
+                          f"one of its signals ({text}.<output>)", e.span)
+            if text is not None:
+                return self._self_ref(e, text, pending)
         meth = getattr(self, "ev_" + type(e).__name__)
         return meth(e, scope)
+
+    # -- an instance's arguments reading its own signals: feedback written inline
+    def _self_ref_text(self, e: ast.Expr, scope: Scope, inst: str) -> str | None:
+        """``mm.ub.q[1]`` (indices evaluated) when ``e`` reads a member of the instance
+        ``inst`` whose arguments are being evaluated, else None."""
+        if isinstance(e, ast.Name):
+            return inst if e.name == inst and e.name not in scope.values else None
+        if isinstance(e, ast.Attr):
+            base = self._self_ref_text(e.obj, scope, inst)
+            return None if base is None else f"{base}.{e.attr}"
+        if isinstance(e, ast.Index):
+            if isinstance(e.obj, ast.Name) and e.obj.name not in scope.values and len(e.indices) == 1 \
+                    and f"{e.obj.name}[{self.const_int(e.indices[0], scope)}]" == inst:
+                return inst  # an instance of an array of them: c[2]
+            base = self._self_ref_text(e.obj, scope, inst)
+            if base is None or base == inst:
+                return None
+            return f"{base}[{', '.join(str(self.const_int(i, scope)) for i in e.indices)}]"
+        if isinstance(e, ast.Call) and e.func in ("flow", "effort", "state") and len(e.args) == 1:
+            base = self._self_ref_text(e.args[0], scope, inst)
+            return None if base is None else f"{e.func}({base})"
+        return None
+
+    def _self_ref(self, e: ast.Expr, text: str, pending: tuple):
+        """A named signal for ``text`` (the instance's own output or sensor, read in one of
+        its arguments), defined once the instance exists (see :meth:`_resolve_self_refs`)."""
+        scope, inst, refs = pending
+        if text not in refs:
+            path = f"{scope.prefix}{inst}.arg_ref{len(refs) + 1}"
+            refs[text] = (sp.Symbol(path, real=True), e)
+        return refs[text][0], None
+
+    def _resolve_self_refs(self, scope: Scope, inst: str, refs: dict) -> None:
+        """Define each signal an instance's arguments read from the instance itself.
+
+        The signal is defined after every signal of the instance (``signal_defs`` keeps
+        declaration order), so its expression can use them; the instance's own
+        expressions hold its symbol, which needs no placeholder.  A loop that goes
+        through a state is an ODE; one that does not is an algebraic loop, which the
+        equations stage solves (and ``bondgraph check`` lists) like any other.
+        """
+        for text, (sym, e) in refs.items():
+            try:
+                v, d = self.eval(e, scope)
+                v = self._to_sympy(v, e.span)
+                if isinstance(v, sp.MatrixBase):
+                    if v.shape != (1, 1):
+                        self.fail(f"'{text}' is a {v.shape[0]}x{v.shape[1]} {'vector' if 1 in v.shape else 'matrix'}; "
+                                  f"an argument of '{inst}' can read one entry of its own signals at a time "
+                                  f"(index it: {text}[1])", e.span)
+                    v = v[0, 0]
+            except _Fail:
+                scope.incomplete = True
+                continue
+            unit = si_unit_name(d) if isinstance(d, Dimension) and d != DIMENSIONLESS else None
+            self.signal_defs[sym.name] = (v, sym, unit, f"{text}, read by an argument of {inst}", e.span)
 
     def ev_Number(self, e: ast.Number, scope):
         if re.fullmatch(r"\d+", e.text):
