@@ -471,6 +471,9 @@ class RobotMap:
     def __init__(self, system: EquationSystem, ref, backend: str = "auto"):
         self.system = system
         self.ref = ref
+        want_in, want_out = robot_contract(ref)  # before the (C) build
+        check_contract(system, inputs=want_in, outputs=want_out, command="crosscheck --robot",
+                       contract="the names of the robot contract (robots/*.bg) for its reference")
         self.model = compile_backend(system, backend)
         pv = system.parameter_values()
         self.p = np.array([pv[n] for n in system.parameter_names], dtype=float)
@@ -479,9 +482,6 @@ class RobotMap:
         self.coordinate_names = list(ref.coordinate_names)
         self.reduced_names = [n for n in self.coordinate_names if n not in POSE]
         outs = system.output_names
-        want_in, want_out = robot_contract(ref)
-        check_contract(system, inputs=want_in, outputs=want_out, command="crosscheck --robot",
-                       contract="the names of the robot contract (robots/*.bg) for its reference")
         self.q_out = [self._output(output_name(n)) for n in self.coordinate_names]
         #: the outputs of zeta: the reference's velocity names (omega_r, omega_l, w_w1 ...)
         self.velocity_names = list(getattr(ref, "velocity_names", None)
