@@ -189,11 +189,11 @@ def test_the_cli_csv_and_final_values_are_in_the_declared_unit(tmp_path, capsys)
     with open(out, newline="") as f:
         rows = list(csv.DictReader(f))
     assert len(rows) == 3
-    for row in rows:
-        t = float(row["time"])
-        assert float(row["v"]) == pytest.approx(SPEED / 1e-3, rel=1e-11)
-        assert float(row["w"]) == pytest.approx(SPEED, rel=1e-11)
-        assert float(row["x"]) == pytest.approx(5e-3 + SPEED * t, rel=1e-8, abs=1e-12)
+    for row in rows:  # the header names the unit of each column: `v [mm/s]`, the state x in SI
+        t = float(row["time [s]"])
+        assert float(row["v [mm/s]"]) == pytest.approx(SPEED / 1e-3, rel=1e-11)
+        assert float(row["w [m/s]"]) == pytest.approx(SPEED, rel=1e-11)
+        assert float(row["x [m]"]) == pytest.approx(5e-3 + SPEED * t, rel=1e-8, abs=1e-12)
     capsys.readouterr()
     assert main(["simulate", str(model), "--stop", "1", "--backend", "numpy"]) == 0
     final = {line.split()[0]: line.split()[1:] for line in capsys.readouterr().out.splitlines()
