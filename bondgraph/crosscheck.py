@@ -53,7 +53,10 @@ class ChainMap:
         self.q_idx, self.w_idx = [], []
         for i in range(n):
             for label, dest in ((f"q{i + 1}", self.q_idx), (f"w{i + 1}", self.w_idx)):
-                if label not in outs:
+                if label not in outs:  # a located error listing every missing output
+                    from .robot_crosscheck import chain_contract, check_contract
+                    check_contract(system, inputs=(), outputs=chain_contract(n)[1], command="crosscheck",
+                                   contract=f"a serial chain of {n} joints: outputs joint angles [rad], rates [rad/s]")
                     raise SimulationError(f"the chain model has no output '{label}'")
                 k_out = outs.index(label)
                 hit = None

@@ -95,3 +95,14 @@ def test_check_contract_on_a_compiled_system(tmp_path):
         RobotMap(system, Ref(), backend="numpy")
     assert f"{_decl(path)}: error: model 'RC' has no input 'tau_a'" in str(e.value)
     assert "no outputs 'q_a', 'w_a'" in str(e.value)
+
+
+def test_chain_map_of_the_python_api_gives_the_located_error(tmp_path):
+    from bondgraph import compile_model, load_model
+    from bondgraph.crosscheck import ChainMap
+
+    path = tmp_path / "rc.bg"
+    path.write_text((ROOT / "tests" / "cli_models" / "rc.bg").read_text())
+    with pytest.raises(SimulationError) as e:
+        ChainMap(compile_model(load_model(str(path))), 1, "numpy")
+    assert str(e.value).startswith(f"{_decl(path)}: error: model 'RC' has no outputs 'q1', 'w1'")
