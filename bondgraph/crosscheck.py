@@ -56,7 +56,8 @@ class ChainMap:
                 if label not in outs:  # a located error listing every missing output
                     from .robot_crosscheck import chain_contract, check_contract
                     check_contract(system, inputs=(), outputs=chain_contract(n)[1], command="crosscheck",
-                                   contract=f"a serial chain of {n} joints: outputs joint angles [rad], rates [rad/s]")
+                                   contract=f"a serial chain of {n} joints: outputs joint angles [rad], "
+                                            f"rates [rad/s]")
                     raise SimulationError(f"the chain model has no output '{label}'")
                 k_out = outs.index(label)
                 hit = None

@@ -188,7 +188,8 @@ def check_contract(model, *, inputs: Sequence[str], outputs: Sequence[str], comm
     quiet = dataclasses.replace(span, text="") if span is not None else None  # quote the line once
     own_out = [o for o in have_out if "." not in o]
     diags = []
-    for kind, want, have, own in (("input", inputs, have_in, have_in), ("output", outputs, have_out, own_out)):
+    for kind, want, have, own in (("input", inputs, have_in, have_in),
+                                  ("output", outputs, have_out, own_out)):
         missing = [n for n in want if n not in have]
         if not missing:
             continue

@@ -394,6 +394,10 @@ def _fmt_dim(d) -> str:
     return si_unit_name(d) if isinstance(d, Dimension) else "?"
 
 
+#: expression nodes that can read an instance's member (``mm``, ``mm.x``, ``mm.q[1]``, ``flow(mm.j)``)
+_REF_NODES = (ast.Name, ast.Attr, ast.Index, ast.Call)
+
+
 class Elaborator:
     """Turns a root :class:`FileCtx` into a :class:`Model`; see the module docstring."""
 
@@ -1604,7 +1608,7 @@ class Elaborator:
     def eval(self, e: ast.Expr, scope: Scope):
         """Evaluate an expression to ``(value, dimension)``."""
         pending = self.pending_self
-        if pending is not None and pending[0] is scope and isinstance(e, (ast.Name, ast.Attr, ast.Index, ast.Call)):
+        if pending is not None and pending[0] is scope and isinstance(e, _REF_NODES):
             text = self._self_ref_text(e, scope, pending[1])
             if text == pending[1]:
                 self.fail(f"'{text}' is the instance being declared, not a value; an argument can read "
@@ -1660,8 +1664,9 @@ class Elaborator:
                 v = self._to_sympy(v, e.span)
                 if isinstance(v, sp.MatrixBase):
                     if v.shape != (1, 1):
-                        self.fail(f"'{text}' is a {v.shape[0]}x{v.shape[1]} {'vector' if 1 in v.shape else 'matrix'}; "
-                                  f"an argument of '{inst}' can read one entry of its own signals at a time "
+                        shape = "vector" if 1 in v.shape else "matrix"
+                        self.fail(f"'{text}' is a {v.shape[0]}x{v.shape[1]} {shape}; an argument of "
+                                  f"'{inst}' can read one entry of its own signals at a time "
                                   f"(index it: {text}[1])", e.span)
                     v = v[0, 0]
             except _Fail:
