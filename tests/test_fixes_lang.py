@@ -139,3 +139,19 @@ def test_self_reference_errors_are_located(arg, where, message):
     line = len(MOTOR.splitlines()) + 3
     col = text.splitlines()[line - 1].index(where) + 1
     assert str(e.value).startswith(f"bad.bg:{line}:{col}: error: {message}"), str(e.value)
+
+
+def test_cli_on_a_file_outside_the_clone(tmp_path, capsys, monkeypatch):
+    from bondgraph.cli import main
+
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "pd.bg").write_text(PD)
+    assert main(["-q", "check", "pd.bg"]) == 0
+    out = capsys.readouterr().out
+    assert "form: explicit ODE" in out and "algebraic loops: none" in out
+    (tmp_path / "bad.bg").write_text(PD.replace("kd * m.omega", "kd * m.w2"))
+    assert main(["-q", "check", "bad.bg"]) == 1
+    err = capsys.readouterr().err
+    line = len(MOTOR.splitlines()) + 6
+    col = PD.splitlines()[line - 1].index("m.omega") + 1
+    assert err.startswith(f"bad.bg:{line}:{col}: error: 'm.w2' is a 2x1 vector") and "Traceback" not in err
