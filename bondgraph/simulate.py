@@ -117,9 +117,9 @@ class SimulationResult:
 
         ``units``: False (the default) names each column by its signal alone;
         True takes the units from ``info["units"]`` (``{name: unit}``, as
-        ``bondgraph simulate`` sets it), a mapping gives them.  A column
-        with a unit is then named ``name [unit]`` (``time [s]``, ``v_C [V]``);
-        a column without one keeps its bare name.  The file stays one header
+        ``bondgraph simulate`` sets it), a mapping gives them.  Then ``time``
+        is ``time [s]``, a column with a unit is named ``name [unit]``
+        (``v_C [V]``) and a column without one keeps its bare name.  The file stays one header
         line and numbers, so ``pandas.read_csv``, ``numpy.loadtxt(skiprows=1)``
         and spreadsheets read it as before.
         """
@@ -129,12 +129,11 @@ class SimulationResult:
 
         cols = list(columns) if columns else self.columns()
         data = np.column_stack([self.time] + [self.signals[c] for c in cols])
-        if units is True:
-            units = self.info.get("units") or {}
         names = ["time"] + cols
-        if units:
-            units = {"time": "s", **dict(units)}
-            names = [f"{n} [{units[n]}]" if units.get(n) else n for n in names]
+        if units is not False and units is not None:
+            known = dict(self.info.get("units") or {}) if units is True else dict(units)
+            known = {"time": "s", **known}
+            names = [f"{n} [{known[n]}]" if known.get(n) else n for n in names]
         header = ",".join(_csv_cell(n) for n in names)
         if not isinstance(path, (str, os.PathLike)):
             np.savetxt(path, data, delimiter=",", header=header, comments="", fmt="%.12g")

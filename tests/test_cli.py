@@ -261,7 +261,7 @@ def test_simulate_overwrites_previous_output(tmp_path):
     out.write_text("old\n")
     p = run("simulate", RC, "--stop", 1, "-o", out)
     assert p.returncode == 0, p.stderr
-    assert out.read_text().startswith("time,")
+    assert out.read_text().startswith("time [s],")
 
 
 def test_simulate_unwritable_directory(tmp_path):

@@ -98,6 +98,9 @@ def test_to_csv_units_from_the_api(tmp_path):
     assert path.read_text().splitlines()[0] == 'time,x,"a,b"'
     res.to_csv(path, units=True)
     assert path.read_text().splitlines()[0] == 'time [s],x [m],"a,b"'
+    res.info["units"] = {}
+    res.to_csv(path, units=True)  # no unit known: time still has its own
+    assert path.read_text().splitlines()[0] == 'time [s],x,"a,b"'
     res.to_csv(path, units={"a,b": "N"})
     assert path.read_text().splitlines()[0] == 'time [s],x,"a,b [N]"'
     with open(path, newline="") as fh:

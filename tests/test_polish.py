@@ -551,4 +551,4 @@ def test_record_of_an_output_is_a_note_not_an_error(tmp_path, capsys):
                          "--record", "vc", "--record", "r.e", "-o", out_csv)
     assert code == 0, err
     assert "note: --record vc: 'vc' is a state or an output" in err
-    assert out_csv.read_text().splitlines()[0].split(",") == ["time", "l.p", "c.q", "i", "vc", "r.e"]
+    assert out_csv.read_text().splitlines()[0].split(",") == ["time [s]", "l.p", "c.q", "i", "vc", "r.e"]
