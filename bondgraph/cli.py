@@ -911,7 +911,7 @@ def cmd_export_fmu(args, progress: Progress) -> int:
                       f"(1e-8) instead of --rtol {args.rtol:g}; pass --tolerance {args.rtol:g} to make them "
                       f"agree, or --tolerance none")
     with progress.step("building the FMU"):
-        export_fmu(system, str(out), fmi_type=args.fmi_type, overwrite=args.force,
+        export_fmu(system, str(out), fmi_type=args.fmi_type, overwrite=args.force, outputs=args.outputs,
                    progress=None if progress.quiet else progress.note, **solver)
     progress.note(f"wrote {out}")
     return EXIT_OK
@@ -1117,6 +1117,9 @@ def build_parser() -> argparse.ArgumentParser:
                    help="DefaultExperiment stop time in s, T > 0 (default: none)")
     p.add_argument("--step-size", type=_number_option("--step-size", low=0.0, unit="s"), metavar="DT",
                    help="DefaultExperiment step size in s, 0 < DT <= T (default: T/500 with --stop-time)")
+    p.add_argument("--outputs", choices=("model", "all"), default="model",
+                   help="causality=\"output\" for the model's own outputs only, the components' being locals "
+                        "(default: model), or for every output (all)")
     p.set_defaults(func=cmd_export_fmu)
 
     p = add("export-urdf", "write the kinematic and inertial tree of a mechanical model as URDF",

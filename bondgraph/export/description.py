@@ -11,7 +11,7 @@ Variable order and value references (one numbering for all types)::
     states             0 .. nx-1          Real, local, continuous, initial="exact"
     der(states)        nx .. 2nx-1        Real, local, derivative=<index of state>
     inputs             2nx .. +nu         Real, input, continuous
-    outputs            .. +ny             Real, output, continuous
+    outputs            .. +ny             Real, output or local (FmuOutput.causality), continuous
     parameters         .. +np             Real, parameter, tunable
     _rtol, _atol, _max_step               Real, parameter, tunable   (Co-Simulation)
     _solver                               Integer, parameter, tunable (Co-Simulation)
@@ -35,6 +35,7 @@ __all__ = [
     "FmuState",
     "FmuInput",
     "FmuOutput",
+    "OUTPUT_CAUSALITIES",
     "FmuParameter",
     "FmuDependency",
     "FmuSolverSettings",
@@ -92,13 +93,25 @@ class FmuInput:
     description: str = ""
 
 
+#: The causalities an :class:`FmuOutput` may have.
+OUTPUT_CAUSALITIES = ("output", "local")
+
+
 @dataclass
 class FmuOutput:
-    """A real output, by its declared name."""
+    """A real output of the model C (``bg_outputs``), by its declared name.
+
+    ``causality`` is ``"output"`` (an interface variable: listed in
+    ``ModelStructure/Outputs`` and ``InitialUnknowns``, recorded by default by
+    importers such as FMPy) or ``"local"`` (a computed variable, readable with
+    ``fmi2GetReal`` and recordable by name, but not for connections; the
+    outputs of component instances, see ``export_fmu(outputs=...)``).  Either
+    way it keeps its place in the value references: the outputs are one block."""
 
     name: str
     unit: str = ""
     description: str = ""
+    causality: str = "output"
 
 
 @dataclass
@@ -160,7 +173,9 @@ class FmuDescription:
     of ``bg_state_names``, ``bg_input_names``, ``bg_output_names`` and
     ``bg_param_names`` of the model C.  ``derivative_dependencies`` and
     ``output_dependencies`` have one :class:`FmuDependency` per state / output;
-    ``None`` means "depends on every state and input".
+    ``None`` means "depends on every state and input".  Only the outputs
+    whose ``causality`` is ``"output"`` appear in ``ModelStructure``; the
+    dependencies of the others are kept but not written.
     """
 
     model_name: str
@@ -435,6 +450,9 @@ def check_description(description: FmuDescription) -> None:
             start = getattr(v, "start", 0.0)
             if not _finite(start):
                 err(f"{kind} '{v.name}' has a non-finite start value {start!r}", v.name)
+            if kind == "output" and getattr(v, "causality", None) not in OUTPUT_CAUSALITIES:
+                err(f"output '{v.name}' has causality {getattr(v, 'causality', None)!r} (use "
+                    f"{' or '.join(map(repr, OUTPUT_CAUSALITIES))})", v.name)
             if kind == "state" and not (_finite(v.nominal) and float(v.nominal) > 0.0):
                 err(f"state '{v.name}' has a nominal value {v.nominal!r}: it must be a "
                     "finite number > 0", v.name)
@@ -645,7 +663,7 @@ def render_model_description(description: FmuDescription,
         var(v.name, lay.input(i), {"causality": "input", "variability": "continuous"},
             v.description, "Real", real(v.unit, start=_num(v.start)))
     for i, v in enumerate(d.outputs):
-        var(v.name, lay.output(i), {"causality": "output", "variability": "continuous"},
+        var(v.name, lay.output(i), {"causality": v.causality, "variability": "continuous"},
             v.description, "Real", real(v.unit))
     for i, v in enumerate(d.parameters):
         var(v.name, lay.parameter(i), {"causality": "parameter", "variability": "tunable"},
@@ -672,16 +690,19 @@ def render_model_description(description: FmuDescription,
     state_idx = [lay.state(i) + 1 for i in range(nx)]
     input_idx = [lay.input(j) + 1 for j in range(nu)]
     param_idx = [lay.parameter(k) + 1 for k in range(lay.np)]
-    out_deps = _dep_lists(d.output_dependencies, lay.ny, nx, nu)
+    # only causality="output" variables are listed (FMI 2.0: ModelStructure/Outputs has exactly
+    # one entry per output, and InitialUnknowns no local), in value-reference order
+    out_deps = [(i, dep) for i, dep in enumerate(_dep_lists(d.output_dependencies, lay.ny, nx, nu))
+                if d.outputs[i].causality == "output"]
     der_deps = _dep_lists(d.derivative_dependencies, nx, nx, nu)
 
     def dep_text(states: list[int], inputs: list[int], extra: list[int] = ()) -> str:
         idx = sorted([state_idx[i] for i in states] + [input_idx[j] for j in inputs] + list(extra))
         return " ".join(map(str, idx))
 
-    if lay.ny:
+    if out_deps:
         outs = ET.SubElement(ms, "Outputs")
-        for i, (sd, ind) in enumerate(out_deps):
+        for i, (sd, ind) in out_deps:
             ET.SubElement(outs, "Unknown", {"index": str(lay.output(i) + 1),
                                             "dependencies": dep_text(sd, ind)})
     if nx:
@@ -689,13 +710,13 @@ def render_model_description(description: FmuDescription,
         for i, (sd, ind) in enumerate(der_deps):
             ET.SubElement(ders, "Unknown", {"index": str(lay.derivative(i) + 1),
                                             "dependencies": dep_text(sd, ind)})
-    if nx or lay.ny:
+    if nx or out_deps:
         # at initialization the start values of states and parameters are known too
         init = ET.SubElement(ms, "InitialUnknowns")
         for i, (sd, ind) in enumerate(der_deps):
             ET.SubElement(init, "Unknown", {"index": str(lay.derivative(i) + 1),
                                             "dependencies": dep_text(sd, ind, param_idx)})
-        for i, (sd, ind) in enumerate(out_deps):
+        for i, (sd, ind) in out_deps:
             ET.SubElement(init, "Unknown", {"index": str(lay.output(i) + 1),
                                             "dependencies": dep_text(sd, ind, param_idx)})
 

@@ -9,7 +9,9 @@ path of an ``.fmu`` archive (:func:`export_fmu`), or, one step earlier, the
 The description follows ``bondgraph simulate``: states by
 ``system.state_names``, inputs by ``system.input_names``, outputs by
 ``system.output_names`` (its CSV columns) and parameters by
-``system.parameter_names``, in the order of the generated model C.  Start
+``system.parameter_names``, in the order of the generated model C.  Only the
+model's own outputs are ``causality="output"``; those of its component
+instances are ``causality="local"`` (:func:`output_causalities`).  Start
 values are the parameter values (with overrides applied) and the initial
 states computed at those values.  The ``ModelStructure`` dependencies come
 from the equation program (:func:`structural_dependencies`).
@@ -49,6 +51,9 @@ __all__ = [
     "fmu_description",
     "default_experiment",
     "structural_dependencies",
+    "output_causalities",
+    "is_model_output",
+    "OUTPUT_CHOICES",
     "state_unit",
     "state_nominals",
     "SOLVERS",
@@ -76,6 +81,10 @@ DEFAULT_TOLERANCE = 1e-8
 #: central differences.  The 16-DOF upper body (32 states) took 51 s of gcc CPU
 #: with it and 8 s without (issue 9); under load its FMU build hit the 600 s limit.
 FMU_SYMBOLIC_JACOBIAN_STATES = 16
+
+#: Values of ``export_fmu(outputs=...)``: ``"model"`` makes only the model's own outputs
+#: ``causality="output"`` (the default), ``"all"`` every output (as before issue 9).
+OUTPUT_CHOICES = ("model", "all")
 
 #: Output points of the default ``DefaultExperiment`` step (``(stop - start) /
 #: 500``, the default output interval of ``bondgraph simulate``).
@@ -131,6 +140,44 @@ def structural_dependencies(system: EquationSystem) -> tuple[list[FmuDependency]
 # ---------------------------------------------------------------------------
 # description
 # ---------------------------------------------------------------------------
+
+def is_model_output(name: str) -> bool:
+    """Whether the output ``name`` (a ``system.output_names`` entry) is the model's own.
+
+    The model's own outputs are the top-level ``output`` lines of the ``.bg``
+    file (``q_waist``, ``q[3]``); a component instance's outputs are named by
+    the instance path (``mm.ub.body.q[3]``), so the name before any index has a
+    dot.  A model built in Python follows the same rule on the names it gives.
+    """
+    return "." not in name.split("[", 1)[0]
+
+
+def output_causalities(system: EquationSystem, outputs: str = "model") -> list[str]:
+    """The FMI causality of each output of ``system``, in system order.
+
+    ``outputs="model"`` (default): ``"output"`` for the model's own outputs
+    (:func:`is_model_output`), ``"local"`` for those of component instances,
+    so that importers connect and record by default what the model declares
+    as its interface (FMPy records every ``causality="output"`` at every
+    point).  A model with no output of its own (a library component exported
+    directly, such as ``library/dc_motor.bg``) keeps every output as
+    ``"output"``: otherwise its FMU would have nothing to connect.
+    ``outputs="all"``: every output is ``"output"`` (the interface before issue 9).
+
+    Raises
+    ------
+    ExportError
+        ``outputs`` is neither ``"model"`` nor ``"all"``.
+    """
+    if outputs not in OUTPUT_CHOICES:
+        raise ExportError(f"unknown outputs choice {outputs!r} (use "
+                          f"{' or '.join(map(repr, OUTPUT_CHOICES))})")
+    names = system.output_names
+    own = [is_model_output(n) for n in names]
+    if outputs == "all" or not any(own):
+        return ["output"] * len(names)
+    return ["output" if o else "local" for o in own]
+
 
 def _unit(u) -> str:
     """A unit as the model declares it (``N*m/A``, ``kg*m^2``), or its SI name when
@@ -425,7 +472,8 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
                     atol: float = 1e-9, max_step: float = 0.0,
                     nominals: Mapping[str, float] | None = None,
                     tolerance: float | None = DEFAULT_TOLERANCE, stop_time: float | None = None,
-                    step_size: float | None = None, nominal_model=None) -> FmuDescription:
+                    step_size: float | None = None, nominal_model=None,
+                    outputs: str = "model") -> FmuDescription:
     """The :class:`FmuDescription` of ``system``.
 
     Parameters
@@ -448,6 +496,9 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
         The ``DefaultExperiment`` (see :func:`default_experiment`).
     nominal_model : optional
         The ``model`` of :func:`state_nominals` (default: the NumPy backend).
+    outputs : ``"model"`` or ``"all"``
+        Which outputs are ``causality="output"`` (:func:`output_causalities`);
+        the others are ``causality="local"``.
 
     Descriptions are the model's doc strings (parameters, inputs, outputs,
     the model; a state gets its element's doc string, or that of the
@@ -458,7 +509,7 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
     ------
     ExportError
         Unknown or non-numeric parameter overrides (all at once), an unknown
-        solver, initial states that are not finite numbers, invalid
+        solver or ``outputs`` choice, initial states that are not finite numbers, invalid
         nominals, or an invalid default experiment.
     """
     experiment = default_experiment(tolerance=tolerance, stop_time=stop_time, step_size=step_size)
@@ -467,6 +518,7 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
         solver = "dop853" if tight else "dopri5"
     if solver not in SOLVERS:
         raise ExportError(f"unknown solver {solver!r} (use {' or '.join(map(repr, SOLVERS))})")
+    causality = output_causalities(system, outputs)
     values = _parameter_values(system, params)
     try:
         x0 = system.initial_state(values)
@@ -485,8 +537,8 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
               for k, st in enumerate(system.states)]
     inputs = [FmuInput(name, _unit(unit), float(default), _doc(m.inputs.get(name)))
               for name, _s, default, unit in system.inputs]
-    outputs = [FmuOutput(name, _unit(unit), _output_doc(system, name))
-               for name, _e, unit in system.outputs]
+    fmu_outputs = [FmuOutput(name, _unit(unit), _output_doc(system, name), causality=causality[k])
+                   for k, (name, _e, unit) in enumerate(system.outputs)]
     parameters = [FmuParameter(name, _unit(unit), values[name], _doc(m.parameters.get(name)))
                   for name, _s, _v, unit in system.parameters]
     return FmuDescription(
@@ -494,7 +546,7 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
         description=_doc(m) or f"bond-graph model {system.name}",
         states=states,
         inputs=inputs,
-        outputs=outputs,
+        outputs=fmu_outputs,
         parameters=parameters,
         derivative_dependencies=der_deps,
         output_dependencies=out_deps,
@@ -563,7 +615,7 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
                model_name: str | None = None, sources: bool = True,
                nominals: Mapping[str, float] | None = None,
                tolerance: float | None = DEFAULT_TOLERANCE, stop_time: float | None = None,
-               step_size: float | None = None) -> Path:
+               step_size: float | None = None, outputs: str = "model") -> Path:
     """Export ``system`` as an FMI 2.0 FMU (Model Exchange and/or Co-Simulation).
 
     Parameters
@@ -600,6 +652,13 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
         ``DefaultExperiment`` stop time and step [s] (default: none, and
         ``stop_time / 500`` when ``stop_time`` is given); see
         :func:`default_experiment`.
+    outputs : ``"model"`` or ``"all"``
+        ``"model"`` (default): only the model's own outputs (the top-level
+        ``output`` lines) are ``causality="output"``; the outputs of component
+        instances (``mm.ub.body.q[3]``) are ``causality="local"``, still
+        readable with ``fmi2GetReal`` and recordable by name.  A model with
+        no output of its own keeps them all as outputs.  ``"all"``: every
+        output is ``causality="output"``.  See :func:`output_causalities`.
 
     Returns
     -------
@@ -620,6 +679,7 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
     if out.exists() and not overwrite:  # fail before the slow steps
         raise ExportError(f"{out} already exists (pass overwrite=True to replace it)")
     system.require_known_inputs("an FMU", ExportError)  # no der(u) for derivative causality
+    output_causalities(system, outputs)  # a bad choice fails before the slow steps
     generated: list[str] = []
 
     def model_c() -> str:
@@ -648,7 +708,7 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
     desc = fmu_description(system, params=params, model_name=model_name, solver=solver,
                            rtol=rtol, atol=atol, max_step=max_step, nominals=nominals,
                            tolerance=tolerance, stop_time=stop_time, step_size=step_size,
-                           nominal_model=nominal_model)
+                           nominal_model=nominal_model, outputs=outputs)
     source = model_c()
     return build_fmu(source, desc, out, fmi_type=fmi_type, sources=sources,
                      overwrite=overwrite, progress=progress, n_statements=_count_statements(system))
