@@ -207,6 +207,14 @@ def open_fmu(path: Path, unzipdir: Path, kind: str = "me", guid: str | None = No
     return fmu, messages, md
 
 
+def own_outputs(system) -> list[str]:
+    """The outputs the FMU declares as ``causality="output"`` (``export_fmu(outputs="model")``):
+    the model's own (no dot before an index), the component instances' being locals; every
+    output when the model has none of its own (docs/fmu.md, "Outputs and locals")."""
+    own = [n for n in system.output_names if "." not in n.split("[", 1)[0]]
+    return own or list(system.output_names)
+
+
 def vr_of(md, name: str) -> int:
     return next(v.valueReference for v in md.modelVariables if v.name == name)
 
@@ -256,11 +264,16 @@ def test_names_follow_the_simulate_columns(motor, finger):
         by = {}
         for v in md.modelVariables:
             by.setdefault(v.causality, []).append(v.name)
-        assert by["output"] == system.output_names
+        # the model's own outputs are the FMU's outputs; those of component instances are locals
+        # in the same block (all names of the simulate columns, in their order)
+        own = own_outputs(system)
+        assert by["output"] == own
+        assert [v.name for v in md.modelVariables if v.name in system.output_names] == system.output_names
         assert by.get("input", []) == system.input_names
         assert [n for n in by.get("parameter", []) if not n.startswith("_")] == system.parameter_names
         assert [v.name for v in md.modelVariables if v.derivative is None and v.causality == "local"
-                and not v.name.startswith("_")] == system.state_names
+                and not v.name.startswith("_")] == system.state_names + [n for n in system.output_names
+                                                                          if n not in own]
     system, path = motor
     assert {"i", "omega_m", "omega_load"} <= set(system.output_names)
     assert system.input_names == ["U"]
@@ -337,7 +350,8 @@ def test_model_structure_equals_the_program_dependencies(motor, finger):
         got = {u.variable.name: sorted(d.name for d in u.dependencies) for u in md.derivatives}
         assert got == {f"der({x})": names(d) for x, d in zip(xs, ders)}
         got = {u.variable.name: sorted(d.name for d in u.dependencies) for u in md.outputs}
-        assert got == {y: names(d) for y, d in zip(system.output_names, outs)}
+        own = own_outputs(system)
+        assert got == {y: names(d) for y, d in zip(system.output_names, outs) if y in own}
         assert index  # 1-based indices resolved by fmpy
     # the DC motor is linear: the structure is exactly its A, B, C, D pattern
     system, _ = motor
@@ -854,4 +868,8 @@ def test_export_file_matches_export_fmu(tmp_path):
     from bondgraph.lang import load_model
 
     system = compile_model(load_model(path))
-    assert [v.name for v in md.modelVariables if v.causality == "output"] == system.output_names
+    # the FMU's outputs are the model's own (robots/dc_motor.bg: i, omega_m, omega_load), not the
+    # motor instance's: those are locals since export_fmu(outputs="model") became the default
+    # (tests/test_fmu_interface.py); every output name is still a variable, in simulate's order
+    assert [v.name for v in md.modelVariables if v.causality == "output"] == own_outputs(system)
+    assert [v.name for v in md.modelVariables if v.name in system.output_names] == system.output_names
