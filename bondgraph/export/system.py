@@ -145,8 +145,8 @@ def is_model_output(name: str) -> bool:
     """Whether the output ``name`` (a ``system.output_names`` entry) is the model's own.
 
     The model's own outputs are the top-level ``output`` lines of the ``.bg``
-    file (``q_waist``, ``q[3]``); a component instance's outputs are named by
-    the instance path (``mm.ub.body.q[3]``), so the name before any index has a
+    file (``q_w1``, ``q[3]``); a component instance's outputs are named by
+    the instance path (``base.chassis.omega[0]``), so the name before any index has a
     dot.  A model built in Python follows the same rule on the names it gives.
     """
     return "." not in name.split("[", 1)[0]
@@ -655,7 +655,7 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
     outputs : ``"model"`` or ``"all"``
         ``"model"`` (default): only the model's own outputs (the top-level
         ``output`` lines) are ``causality="output"``; the outputs of component
-        instances (``mm.ub.body.q[3]``) are ``causality="local"``, still
+        instances (``base.chassis.omega[0]``) are ``causality="local"``, still
         readable with ``fmi2GetReal`` and recordable by name.  A model with
         no output of its own keeps them all as outputs.  ``"all"``: every
         output is ``causality="output"``.  See :func:`output_causalities`.
