@@ -23,7 +23,8 @@ gcc's CPU included, and the number of model C units), unless ``--fmu-dir``
 gives FMUs exported before (``<name>.fmu``).  Each FMU is run with
 ``fmpy.simulate_fmu`` in Co-Simulation for ``--stop`` seconds (default 10)
 with FMPy's defaults otherwise (500 output points, the DefaultExperiment
-tolerance 1e-8, every output recorded), once per solver setting of
+tolerance 1e-8, every ``causality="output"`` recorded: the model's own outputs unless
+``--export-outputs all``), once per solver setting of
 ``--settings`` (default: Dormand-Prince 5(4) and DOP853 at the default
 tolerance, DOP853 at ``_rtol`` 1e-6).  Input sets (``--cases``):
 
@@ -311,8 +312,9 @@ SETTINGS = {
 
 
 def recorded_outputs(md, which: str = "all") -> list[str]:
-    """The outputs FMPy records: ``all`` (every ``causality="output"``), ``model`` (the top-level
-    model's own, names without a dot: the 18-DOF PD robot's 57 of 220) or ``q`` (the joint angles
+    """The outputs FMPy records: ``all`` (every ``causality="output"``: the model's own since
+    ``export_fmu(outputs="model")``, all 220 of the 18-DOF PD robot with ``--export-outputs all``),
+    ``model`` (the top-level model's own, names without a dot: its 57) or ``q`` (the joint angles
     ``q_*`` only, which the ``ctl`` check needs)."""
     outs = [v.name for v in md.modelVariables if v.causality == "output"]
     if which == "model":
@@ -389,7 +391,7 @@ def breakdown_text() -> str:
             f"({b['outputs']} outputs x {b['points']} points) + rest {rest * 1e3:.0f}")
 
 
-def _export_timed(system, path: str, cache: Path) -> tuple[float, float, int]:
+def _export_timed(system, path: str, cache: Path, outputs: str = "model") -> tuple[float, float, int]:
     """(wall s, CPU s with gcc, model C units) of a cold export."""
     import os
     import resource
@@ -400,7 +402,7 @@ def _export_timed(system, path: str, cache: Path) -> tuple[float, float, int]:
     try:
         r0 = resource.getrusage(resource.RUSAGE_CHILDREN)
         w0, c0 = time.perf_counter(), time.process_time()
-        export_fmu(system, path, overwrite=True)
+        export_fmu(system, path, overwrite=True, outputs=outputs)
         wall, cpu = time.perf_counter() - w0, time.process_time() - c0
         r1 = resource.getrusage(resource.RUSAGE_CHILDREN)
         cpu += (r1.ru_utime + r1.ru_stime) - (r0.ru_utime + r0.ru_stime)
@@ -434,7 +436,7 @@ def main_robots(args) -> None:
             else:
                 system = compile_model(load_model(REPO / "robots" / f"{name}.bg"))
                 path = str(Path(tmp) / f"{name}.fmu")
-                wall, cpu, units = _export_timed(system, path, Path(tmp) / f"cache-{name}")
+                wall, cpu, units = _export_timed(system, path, Path(tmp) / f"cache-{name}", args.export_outputs)
                 build = f"{wall:.0f} / {cpu:.0f} ({units} units)"
                 print(name, "build wall / CPU (s):", build, flush=True)
             md = read_model_description(path)
@@ -490,8 +492,11 @@ def main() -> None:
                     choices=sorted(SETTINGS), help="with --robots: Co-Simulation solver settings")
     ap.add_argument("--stop", type=float, default=10.0, help="with --robots: CS run [s] (10)")
     ap.add_argument("--outputs", choices=["all", "model", "q"], default="all",
-                    help="with --robots: the outputs FMPy records (all: every output, FMPy's default; "
-                         "model: the top-level model's own, names without a dot; q: the joint angles)")
+                    help="with --robots: the outputs FMPy records (all: every causality=output, FMPy's "
+                         "default; model: the top-level model's own, names without a dot; q: the joint angles)")
+    ap.add_argument("--export-outputs", choices=["model", "all"], default="model",
+                    help="with --robots: export_fmu(outputs=...) of the FMUs built here (model: components' "
+                         "outputs are locals, the default; all: every output causality=output, as before)")
     ap.add_argument("--breakdown", action="store_true",
                     help="with --robots: print the CPU time in fmi2DoStep, in FMPy's recording and the rest")
     ap.add_argument("--me", action="store_true", help="with --robots: also a Model Exchange run")
