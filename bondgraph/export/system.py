@@ -159,9 +159,11 @@ def output_causalities(system: EquationSystem, outputs: str = "model") -> list[s
     (:func:`is_model_output`), ``"local"`` for those of component instances,
     so that importers connect and record by default what the model declares
     as its interface (FMPy records every ``causality="output"`` at every
-    point).  A model with no output of its own (a library component exported
-    directly, such as ``library/dc_motor.bg``) keeps every output as
-    ``"output"``: otherwise its FMU would have nothing to connect.
+    point).  A model with no output of its own (one that only instantiates
+    components, say a ``DCMotor motor`` and its load) keeps every output as
+    ``"output"``: otherwise its FMU would have nothing to connect.  (A
+    component exported on its own, ``--top DCMotor``, is the top level: its
+    outputs have no dot and are its own.)
     ``outputs="all"``: every output is ``"output"`` (the interface before issue 9).
 
     Raises
