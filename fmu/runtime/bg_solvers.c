@@ -8,6 +8,9 @@
 #include <float.h>
 #include <math.h>
 #include <string.h>
+#ifdef BDF_DEBUG
+#include <stdio.h>
+#endif
 
 #define BG_ODE_DEFAULT_MAX_STEPS 500000L
 #define BG_ODE_MAX_SOFT_RETRIES 40
@@ -551,11 +554,14 @@ static int lu_factor(int n, double *A, int *piv)
 
 static void lu_solve(int n, const double *LU, const int *piv, double *b)
 {
+    /* lu_factor swaps whole rows (L's columns too), so L is stored in the
+     * final row order: all the interchanges first, then L z = P b */
     for (int k = 0; k < n; ++k) {
         int p = piv[k];
         if (p != k) { double t = b[k]; b[k] = b[p]; b[p] = t; }
-        for (int i = k + 1; i < n; ++i) b[i] -= LU[i * n + k] * b[k];
     }
+    for (int k = 0; k < n; ++k)
+        for (int i = k + 1; i < n; ++i) b[i] -= LU[i * n + k] * b[k];
     for (int i = n - 1; i >= 0; --i) {
         double sum = b[i];
         for (int j = i + 1; j < n; ++j) sum -= LU[i * n + j] * b[j];
@@ -714,6 +720,350 @@ int bg_ode_rodas4(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
                 h *= fmax(0.2, 0.9 * pow(en, -0.25));
             }
             if (step_too_small(t, h)) { s->t_fail = t; return BG_ODE_STEP_TOO_SMALL; }
+        }
+    }
+}
+
+/* ----------------------------------------------------------------------
+ * Variable-order BDF in the NDF form (orders 1..5, quasi-constant step;
+ * Shampine & Reichelt, "The MATLAB ODE Suite", SIAM J. Sci. Comput. 1997)
+ * with a simplified Newton iteration whose Jacobian (forward differences
+ * of f, or jac) and LU factorisation are reused over many steps.
+ *
+ * The solution is kept as backward differences D[j] = nabla^j y_n on a grid
+ * of constant step h; the predictor is p = sum_{j<=k} D[j], and the step
+ * solves for d = y_{n+1} - p
+ *     (1 - kappa_k) gamma_k d + psi = h f(t_{n+1}, p + d),
+ *     psi = sum_{j=1..k} gamma_j D[j],  gamma_j = sum_{i<=j} 1/i,
+ * by Newton with the matrix I - c J, c = h / ((1 - kappa_k) gamma_k).  The
+ * local error is (kappa_k gamma_k + 1/(k+1)) d.  A step-size change by r
+ * re-expresses the differences of the interpolating polynomial on the new
+ * grid (bdf_rescale).  The LU is recomputed only when c drifts by more than
+ * 30 % from the c it was made with, the Jacobian only when Newton fails to
+ * converge with a stale one.
+ * ---------------------------------------------------------------------- */
+#define BDF_MAXK 5
+#define BDF_NEWTON_MAXIT 4
+#define BDF_TAG 20261215.0
+static const double bdf_kappa[BDF_MAXK + 1] = {0.0, -0.1850, -1.0 / 9.0, -0.0823, -0.0415, 0.0};
+
+static double bdf_gamma(int k)
+{
+    double g = 0.0;
+    for (int i = 1; i <= k; ++i) g += 1.0 / i;
+    return g;
+}
+
+static double bdf_err_const(int k)
+{
+    return bdf_kappa[k] * bdf_gamma(k) + 1.0 / (k + 1);
+}
+
+/* scalars of the BDF continuation, after the vectors (see bdf layout) */
+enum { BQ_TAG, BQ_ORDER, BQ_NEQUAL, BQ_H, BQ_CLU, BQ_LU, BQ_JAC, BQ_N };
+
+/* C(s, m) = s (s+1) ... (s+m-1) / m!: the Newton backward basis */
+static double bdf_basis(double s, int m)
+{
+    double v = 1.0;
+    for (int q = 0; q < m; ++q) v *= (s + q) / (q + 1);
+    return v;
+}
+
+/* D[1..k] <- the backward differences, with step r*h, of the polynomial
+ * P(t_n + s h) = sum_j D[j] C(s, j) (D[0] = P(t_n) is unchanged) */
+static void bdf_rescale(int n, int k, double r, double **D, double *tmp)
+{
+    double T[BDF_MAXK + 1][BDF_MAXK + 1];
+    for (int i = 1; i <= k; ++i)
+        for (int m = 1; m <= k; ++m) {
+            /* nabla'^i of C(., m) at s = 0: sum_l (-1)^l binom(i, l) C(-r l, m) */
+            double acc = 0.0, bin = 1.0;
+            for (int l = 0; l <= i; ++l) {
+                acc += ((l & 1) ? -bin : bin) * bdf_basis(-r * l, m);
+                bin = bin * (i - l) / (l + 1);
+            }
+            T[i][m] = acc;
+        }
+    for (int i = 1; i <= k; ++i)
+        for (int q = 0; q < n; ++q) {
+            double acc = 0.0;
+            for (int m = 1; m <= k; ++m) acc += T[i][m] * D[m][q];
+            tmp[(i - 1) * n + q] = acc;
+        }
+    for (int i = 1; i <= k; ++i) memcpy(D[i], tmp + (i - 1) * n, (size_t)n * sizeof(double));
+}
+
+/* x = P(t + s h) from the differences of order k */
+static void bdf_interp(int n, int k, double s, double **D, double *x)
+{
+    memcpy(x, D[0], (size_t)n * sizeof(double));
+    for (int j = 1; j <= k; ++j) {
+        double b = bdf_basis(s, j);
+        for (int q = 0; q < n; ++q) x[q] += b * D[j][q];
+    }
+}
+
+static double bdf_norm(const bg_ode *s, const double *v, const double *scale)
+{
+    double sum = 0.0;
+    for (int i = 0; i < s->n; ++i) {
+        double r = v[i] / scale[i];
+        sum += r * r;
+    }
+    double e = sqrt(sum / (double)s->n);
+    return isfinite(e) ? e : HUGE_VAL;
+}
+
+/* df/dx at (t, x) into J (row-major): jac, or forward differences of f
+ * (f0 = f(t, x) is evaluated here; tmp, f1: n doubles each) */
+static int bdf_jacobian(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx, double t,
+                        const double *x, double *J, double *xx, double *f0, double *f1)
+{
+    const int n = s->n;
+    s->n_jac++;
+    if (jac != NULL) {
+        int rc = jac(ctx, t, x, J);
+        if (rc != 0) return rc;
+        return all_finite(n * n, J) ? 0 : BG_ODE_RHS_SOFT;
+    }
+    s->n_rhs++;
+    int rc = f(ctx, t, x, f0);
+    if (rc != 0) return rc;
+    memcpy(xx, x, (size_t)n * sizeof(double));
+    const double floor_ = fmax(s->atol / fmax(s->rtol, 1e-300), 1e-10);
+    for (int j = 0; j < n; ++j) {
+        double dj = sqrt(DBL_EPSILON) * fmax(fabs(x[j]), floor_);
+        volatile double xp = x[j] + dj;
+        dj = xp - x[j];
+        xx[j] = xp;
+        s->n_rhs++;
+        rc = f(ctx, t, xx, f1);
+        xx[j] = x[j];
+        if (rc != 0) return rc;
+        for (int i = 0; i < n; ++i) J[i * n + j] = (f1[i] - f0[i]) / dj;
+    }
+    return all_finite(n * n, J) ? 0 : BG_ODE_RHS_SOFT;
+}
+
+int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
+               double t0, double t1, double *x)
+{
+    const int n = s->n;
+    if (n <= 0 || !(t1 > t0)) return BG_ODE_OK;
+    /* layout: J, LU (n*n each), D[0..7], tmp (5n), p, d, y, fv, dy, sc, then the scalars */
+    double *w = s->work;
+    double *J = w, *LU = w + (size_t)n * n;
+    double *D[BDF_MAXK + 3];
+    double *v0 = w + 2 * (size_t)n * n;
+    for (int i = 0; i < BDF_MAXK + 3; ++i) D[i] = v0 + (size_t)i * n;
+    double *tmp = v0 + 8 * (size_t)n;
+    double *p = tmp + 5 * (size_t)n, *d = p + n, *y = d + n, *fv = y + n, *dy = fv + n, *sc = dy + n;
+    double *q = sc + n;  /* BQ_N scalars */
+    int *piv = s->iwork;
+    long max_steps = s->max_steps > 0 ? s->max_steps : BG_ODE_DEFAULT_MAX_STEPS;
+    double t_stop = s->overshoot ? fmax(t1, s->t_end) : t1;
+    double hmax = s->max_step > 0.0 ? s->max_step : HUGE_VAL;
+    const double newton_tol = fmax(10.0 * DBL_EPSILON / s->rtol, fmin(0.03, sqrt(s->rtol)));
+    int rc;
+
+    const int mine = q[BQ_TAG] == BDF_TAG;
+    int jac_ok = mine && q[BQ_JAC] != 0.0;  /* J holds a Jacobian of this model (maybe stale) */
+    int lu_ok = jac_ok && q[BQ_LU] != 0.0;
+    double c_lu = q[BQ_CLU];
+    int k, n_equal;
+    double t, h;
+    if (mine && s->cont_valid && s->t_prev <= t0 && t0 <= s->t_a) {
+        t = s->t_a;
+        k = (int)q[BQ_ORDER];
+        n_equal = (int)q[BQ_NEQUAL];
+        h = q[BQ_H];
+        if (t1 <= t) {
+            bdf_interp(n, k, (t1 - t) / h, D, x);
+            return BG_ODE_OK;
+        }
+    } else {
+        t = t0;
+        memcpy(D[0], x, (size_t)n * sizeof(double));
+        s->n_rhs++;
+        rc = classify(s, f(ctx, t0, x, fv), t0, 1);
+        if (rc) return rc;
+        if (!all_finite(n, fv)) { s->t_fail = t0; return BG_ODE_NONFINITE; }
+        h = s->h > 0.0 ? s->h : initial_step(s, f, ctx, t, x, fv, fmin(hmax, t_stop - t0), 1, y, dy);
+        h = fmin(fmin(h, hmax), t_stop - t0);
+        for (int i = 0; i < n; ++i) D[1][i] = h * fv[i];
+        for (int j = 2; j < BDF_MAXK + 3; ++j) memset(D[j], 0, (size_t)n * sizeof(double));
+        k = 1;
+        n_equal = 0;
+    }
+    q[BQ_TAG] = 0.0;  /* until the continuation is consistent again */
+    s->cont_valid = s->f0_valid = s->dense_valid = 0;
+    int jac_current = 0, n_fail = 0;
+    long steps = 0;
+
+    for (;;) {
+        if (steps++ >= max_steps) { s->t_fail = t; return BG_ODE_TOO_MANY_STEPS; }
+        /* the step may not pass t_stop nor exceed hmax */
+        double hnew = h;
+        if (hnew > hmax) hnew = hmax;
+        if (t + hnew > t_stop || t + 1.0001 * hnew >= t_stop) hnew = t_stop - t;
+        if (hnew != h) {
+            bdf_rescale(n, k, hnew / h, D, tmp);
+            h = hnew;
+            n_equal = 0;
+        }
+        if (step_too_small(t, h)) { s->t_fail = t; return BG_ODE_STEP_TOO_SMALL; }
+        const double tn = (t + h >= t_stop) ? t_stop : t + h;
+        const double alpha = (1.0 - bdf_kappa[k]) * bdf_gamma(k);
+        const double c = h / alpha;
+        for (int i = 0; i < n; ++i) {
+            double acc = 0.0, ps = 0.0, g = 0.0;
+            for (int j = 0; j <= k; ++j) acc += D[j][i];
+            for (int j = 1; j <= k; ++j) { g += 1.0 / j; ps += g * D[j][i]; }
+            p[i] = acc;
+            tmp[i] = ps / alpha;  /* psi / alpha */
+            sc[i] = s->atol + s->rtol * fabs(acc);
+        }
+        if (!jac_ok) {
+            rc = bdf_jacobian(s, f, jac, ctx, t, D[0], J, y, fv, dy);
+            if (rc != 0) { rc = classify(s, rc, t, 1); return rc ? rc : BG_ODE_NONFINITE; }
+            jac_ok = jac_current = 1;
+            lu_ok = 0;
+        }
+        if (!lu_ok || fabs(c / c_lu - 1.0) > 0.3) {
+            for (size_t i = 0; i < (size_t)n * n; ++i) LU[i] = -c * J[i];
+            for (int i = 0; i < n; ++i) LU[(size_t)i * n + i] += 1.0;
+            if (lu_factor(n, LU, piv)) {
+                lu_ok = 0;
+                s->n_rejected++;
+                if (++n_fail > BG_ODE_MAX_SOFT_RETRIES) { s->t_fail = t; return BG_ODE_SINGULAR; }
+                bdf_rescale(n, k, 0.5, D, tmp);
+                h *= 0.5;
+                n_equal = 0;
+                continue;
+            }
+            lu_ok = 1;
+            c_lu = c;
+        }
+        /* simplified Newton for d */
+        memcpy(y, p, (size_t)n * sizeof(double));
+        memset(d, 0, (size_t)n * sizeof(double));
+        int converged = 0, it;
+        double dy_old = 0.0, rate = -1.0;
+        for (it = 0; it < BDF_NEWTON_MAXIT; ++it) {
+            s->n_rhs++;
+            int r_ = f(ctx, tn, y, fv);
+            if (r_ != 0) {
+                rc = classify(s, r_, tn, 0);
+                if (rc) return rc;
+                break;
+            }
+            for (int i = 0; i < n; ++i) dy[i] = c * fv[i] - tmp[i] - d[i];
+            lu_solve(n, LU, piv, dy);
+            double dn = bdf_norm(s, dy, sc);
+            if (!isfinite(dn)) break;
+            if (it > 0) {
+                rate = dn / dy_old;
+                if (rate >= 1.0 || pow(rate, BDF_NEWTON_MAXIT - it) / (1.0 - rate) * dn > newton_tol) break;
+            }
+            for (int i = 0; i < n; ++i) { y[i] += dy[i]; d[i] += dy[i]; }
+            if (dn == 0.0 || (rate > 0.0 && rate / (1.0 - rate) * dn < newton_tol)) { converged = 1; ++it; break; }
+            dy_old = dn;
+        }
+        if (!converged) {
+#ifdef BDF_DEBUG
+            fprintf(stderr, "newton fail t=%g h=%g k=%d it=%d rate=%g jc=%d c/clu=%g\n", t, h, k, it, rate, jac_current, c / c_lu);
+#endif
+            s->n_rejected++;
+            if (++n_fail > BG_ODE_MAX_SOFT_RETRIES) { s->t_fail = t; return BG_ODE_NONFINITE; }
+            if (!jac_current) {
+                jac_ok = 0;  /* a fresh Jacobian, same step */
+                continue;
+            }
+            if (c != c_lu) { lu_ok = 0; continue; }  /* a fresh LU first */
+            bdf_rescale(n, k, 0.5, D, tmp);
+            h *= 0.5;
+            n_equal = 0;
+            continue;
+        }
+        /* error estimate */
+        const double safety = 0.9 * (2 * BDF_NEWTON_MAXIT + 1) / (2 * BDF_NEWTON_MAXIT + it);
+        for (int i = 0; i < n; ++i) {
+            sc[i] = s->atol + s->rtol * fmax(fabs(D[0][i]), fabs(y[i]));
+            dy[i] = bdf_err_const(k) * d[i];
+        }
+        double en = bdf_norm(s, dy, sc);
+        if (!all_finite(n, y)) en = HUGE_VAL;
+        if (en > 1.0) {
+#ifdef BDF_DEBUG
+            fprintf(stderr, "err reject t=%g h=%g k=%d en=%g\n", t, h, k, en);
+#endif
+            s->n_rejected++;
+            double fac = en == HUGE_VAL ? 0.2 : fmax(0.2, safety * pow(en, -1.0 / (k + 1)));
+            bdf_rescale(n, k, fac, D, tmp);
+            h *= fac;
+            n_equal = 0;
+            continue;
+        }
+        /* accepted */
+        n_fail = 0;
+        s->n_accepted++;
+        double t_old = t;
+        t = tn;
+        for (int i = 0; i < n; ++i) {
+            D[k + 2][i] = d[i] - D[k + 1][i];
+            D[k + 1][i] = d[i];
+        }
+        for (int j = k; j >= 0; --j)
+            for (int i = 0; i < n; ++i) D[j][i] += D[j + 1][i];
+        jac_current = 0;
+        n_equal++;
+        int done = t >= t1;
+        if (done) {
+            /* x(t1) before any change of the step or the order */
+            if (t == t1) memcpy(x, D[0], (size_t)n * sizeof(double));
+            else bdf_interp(n, k, (t1 - t) / h, D, x);
+        }
+        if (n_equal >= k + 1) {
+            /* order and step for the next steps: orders k-1, k, k+1 */
+            double em = HUGE_VAL, ep = HUGE_VAL;
+            if (k > 1) {
+                for (int i = 0; i < n; ++i) dy[i] = bdf_err_const(k - 1) * D[k][i];
+                em = bdf_norm(s, dy, sc);
+            }
+            if (k < BDF_MAXK) {
+                for (int i = 0; i < n; ++i) dy[i] = bdf_err_const(k + 1) * D[k + 2][i];
+                ep = bdf_norm(s, dy, sc);
+            }
+            double fm = k > 1 ? (em > 0.0 ? pow(em, -1.0 / k) : 10.0) : 0.0;
+            double f0 = en > 0.0 ? pow(en, -1.0 / (k + 1)) : 10.0;
+            double fp = k < BDF_MAXK ? (ep > 0.0 ? pow(ep, -1.0 / (k + 2)) : 10.0) : 0.0;
+            int dk = 0;
+            double best = f0;
+            if (fm > best) { best = fm; dk = -1; }
+            if (fp > best) { best = fp; dk = 1; }
+            double fac = fmin(10.0, safety * best);
+            if (dk != 0 || fac < 1.0 || fac >= 1.2) {
+                k += dk;
+                bdf_rescale(n, k, fac, D, tmp);
+                h *= fac;
+                n_equal = 0;
+            }
+        }
+        if (done) {
+            s->t_prev = t_old;
+            s->t_a = t;
+            s->h_a = t - t_old;
+            s->h = h;
+            q[BQ_ORDER] = k;
+            q[BQ_NEQUAL] = n_equal;
+            q[BQ_H] = h;
+            q[BQ_CLU] = c_lu;
+            q[BQ_LU] = lu_ok;
+            q[BQ_JAC] = jac_ok;
+            q[BQ_TAG] = BDF_TAG;
+            s->cont_valid = 1;
+            return BG_ODE_OK;
         }
     }
 }

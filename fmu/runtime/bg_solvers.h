@@ -12,6 +12,9 @@
  *   bg_ode_dop853 : Dormand-Prince 8(5,3), explicit, order 8, FSAL (Hairer,
  *                   Norsett & Wanner's DOP853 coefficients and its combined
  *                   5th/3rd-order error estimate); for tight tolerances.
+ *   bg_ode_bdf    : variable-order BDF (orders 1-5, NDF form), implicit, for
+ *                   stiff models: the Jacobian (forward differences of f)
+ *                   and the LU of the Newton matrix are reused over steps.
  *   bg_ode_rodas4 : RODAS4, a 6-stage L-stable stiffly accurate Rosenbrock
  *                   method of order 4(3) (Hairer & Wanner, Solving ODEs II,
  *                   sect. IV.7) using the analytic Jacobian df/dx and a
@@ -37,6 +40,7 @@
 #define BG_ODE_DOPRI5 0
 #define BG_ODE_RODAS4 1
 #define BG_ODE_DOP853 2
+#define BG_ODE_BDF 3
 
 /* Callbacks return 0 on success, BG_ODE_RHS_SOFT when the values are not
  * finite (the integrator rejects the step and retries with a smaller one;
@@ -101,6 +105,15 @@ int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
 
 int bg_ode_rodas4(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
                   double t0, double t1, double *x);
+
+/* Variable-order BDF (NDF form, orders 1..5) for stiff models, with a
+ * simplified Newton iteration reusing the Jacobian and its LU over many steps
+ * and calls.  jac may be NULL: forward differences of f (n evaluations per
+ * Jacobian).  Steps past t1 with `overshoot` like the Dormand-Prince methods
+ * (x(t1) from the interpolating polynomial); a call with cont_valid set whose
+ * t0 lies on the last step goes on with the kept history (in work). */
+int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
+               double t0, double t1, double *x);
 
 /* Human-readable text of a BG_ODE_* code. */
 const char *bg_ode_strerror(int code);

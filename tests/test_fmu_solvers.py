@@ -1,0 +1,143 @@
+"""The Co-Simulation integrators of fmu/runtime/bg_solvers.c, called directly (ctypes).
+
+The BDF solver (``bg_ode_bdf``, ``_solver`` = 3) against independent references:
+stiff linear systems against ``scipy.linalg.expm``, Van der Pol (mu = 1000)
+against scipy's Radau at rtol 1e-12, and the same runs split into many calls
+(the continuation kept in the workspace) against one call.
+"""
+from __future__ import annotations
+
+import ctypes
+import shutil
+import subprocess
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.integrate import solve_ivp
+from scipy.linalg import expm
+
+RUNTIME = Path(__file__).resolve().parents[1] / "fmu" / "runtime"
+
+pytestmark = pytest.mark.skipif(shutil.which("gcc") is None, reason="gcc is needed")
+
+RHS = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double,
+                       ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_double))
+JAC = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double,
+                       ctypes.POINTER(ctypes.c_double), ctypes.POINTER(ctypes.c_double))
+
+
+class Ode(ctypes.Structure):
+    """bg_ode of bg_solvers.h, field by field."""
+    _fields_ = [("n", ctypes.c_int), ("rtol", ctypes.c_double), ("atol", ctypes.c_double),
+                ("max_step", ctypes.c_double), ("h", ctypes.c_double), ("max_steps", ctypes.c_long),
+                ("n_accepted", ctypes.c_long), ("n_rejected", ctypes.c_long), ("n_rhs", ctypes.c_long),
+                ("n_jac", ctypes.c_long), ("model_status", ctypes.c_int), ("t_fail", ctypes.c_double),
+                ("f0", ctypes.POINTER(ctypes.c_double)), ("f0_valid", ctypes.c_int),
+                ("work", ctypes.POINTER(ctypes.c_double)), ("iwork", ctypes.POINTER(ctypes.c_int)),
+                ("overshoot", ctypes.c_int), ("t_end", ctypes.c_double), ("cont_valid", ctypes.c_int),
+                ("dense_valid", ctypes.c_int), ("t_a", ctypes.c_double), ("t_prev", ctypes.c_double),
+                ("h_a", ctypes.c_double)]
+
+
+@pytest.fixture(scope="module")
+def lib(tmp_path_factory):
+    out = tmp_path_factory.mktemp("solvers") / "bg_solvers.so"
+    subprocess.run(["gcc", "-shared", "-fPIC", "-O2", "-std=c99", "-o", str(out),
+                    str(RUNTIME / "bg_solvers.c"), "-lm"], check=True)
+    so = ctypes.CDLL(str(out))
+    so.bg_ode_work_doubles.restype = ctypes.c_size_t
+    so.bg_ode_work_doubles.argtypes = [ctypes.c_int]
+    so.bg_ode_bdf.argtypes = [ctypes.POINTER(Ode), RHS, ctypes.c_void_p, ctypes.c_void_p,
+                              ctypes.c_double, ctypes.c_double, ctypes.POINTER(ctypes.c_double)]
+    so.bg_ode_bdf.restype = ctypes.c_int
+    return so
+
+
+class Solver:
+    """One bg_ode with its workspace; run(t0, t1, x) calls bg_ode_bdf (ODE dx/dt = fun(t, x))."""
+
+    def __init__(self, lib, n, fun, rtol=1e-8, atol=1e-10, overshoot=False):
+        self.lib, self.fun = lib, fun
+        self.work = (ctypes.c_double * lib.bg_ode_work_doubles(n))()
+        self.iwork = (ctypes.c_int * n)()
+        self.f0 = (ctypes.c_double * n)()
+        self.s = Ode(n=n, rtol=rtol, atol=atol, f0=self.f0, work=self.work, iwork=self.iwork,
+                     overshoot=int(overshoot), t_end=float("inf"))
+        self.n = n
+
+        def rhs(_ctx, t, x, dx):
+            v = fun(t, np.ctypeslib.as_array(x, (n,)).copy())
+            for i in range(n):
+                dx[i] = v[i]
+            return 0
+        self.cb = RHS(rhs)
+
+    def run(self, t0, t1, x):
+        xb = (ctypes.c_double * self.n)(*x)
+        rc = self.lib.bg_ode_bdf(ctypes.byref(self.s), self.cb, None, None, t0, t1, xb)
+        assert rc == 0, f"bg_ode_bdf returned {rc}"
+        return np.array(xb[:])
+
+
+def stiff_linear(n=12, seed=3):
+    """A = V diag(lam) V^-1: eigenvalues from -1 to -1e5 (real) and -1 +- 30i."""
+    rng = np.random.default_rng(seed)
+    lam = -np.logspace(0, 5, n - 2)
+    blocks = np.zeros((n, n))
+    blocks[:n - 2, :n - 2] = np.diag(lam)
+    blocks[n - 2:, n - 2:] = [[-1.0, 30.0], [-30.0, -1.0]]
+    V = np.eye(n) + 0.3 * rng.standard_normal((n, n))
+    return V @ blocks @ np.linalg.inv(V)
+
+
+@pytest.mark.parametrize("rtol", [1e-6, 1e-9])
+def test_bdf_stiff_linear_matches_expm(lib, rtol):
+    A = stiff_linear()
+    x0 = np.linspace(1.0, 2.0, A.shape[0])
+    s = Solver(lib, A.shape[0], lambda t, x: A @ x, rtol=rtol, atol=rtol * 1e-2)
+    x = s.run(0.0, 2.0, x0)
+    exact = expm(2.0 * A) @ x0
+    # global error: a small multiple of the tolerance (stated: 100 rtol relative to max|x|)
+    assert np.max(np.abs(x - exact)) < 100 * rtol * np.max(np.abs(x0))
+    # stiff: far fewer steps than an explicit method's stability limit, 2.0 * 1e5 / 3.3 = 60600 (DOPRI5)
+    assert s.s.n_accepted < 6000
+    # a linear system: one Jacobian (forward differences) serves the whole run
+    assert s.s.n_jac <= 2
+
+
+def test_bdf_forced_linear_split_calls(lib):
+    """x' = A x + b sin(t), many calls with overshoot against expm-based quadrature and one call."""
+    A = stiff_linear(8, seed=5)
+    b = np.linspace(-1, 1, 8)
+    fun = lambda t, x: A @ x + b * np.sin(t)  # noqa: E731
+    x0 = np.ones(8)
+    ref = solve_ivp(fun, (0, 3), x0, method="Radau", rtol=1e-13, atol=1e-15, jac=lambda t, x: A).y[:, -1]
+    one = Solver(lib, 8, fun, rtol=1e-9, atol=1e-11, overshoot=True)
+    xa = one.run(0.0, 3.0, x0)
+    split = Solver(lib, 8, fun, rtol=1e-9, atol=1e-11, overshoot=True)
+    x = x0.copy()
+    ts = np.linspace(0.0, 3.0, 301)
+    for a, bb in zip(ts[:-1], ts[1:]):
+        x = split.run(a, bb, x)
+        split.s.cont_valid = split.s.cont_valid  # kept by the solver
+    assert np.max(np.abs(xa - ref)) < 1e-7
+    assert np.max(np.abs(x - ref)) < 1e-7
+    # the continuation is used: about as many steps as one call, not 300 restarts
+    assert split.s.n_accepted < 2 * one.s.n_accepted + 20
+
+
+def test_bdf_van_der_pol_matches_radau(lib):
+    mu = 1000.0
+
+    def vdp(t, x):
+        return np.array([x[1], mu * ((1 - x[0] ** 2) * x[1]) - x[0]])
+    x0 = np.array([2.0, 0.0])
+    T = 1500.0
+    ref = solve_ivp(vdp, (0, T), x0, method="Radau", rtol=1e-12, atol=1e-12,
+                    jac=lambda t, x: np.array([[0, 1], [-2 * mu * x[0] * x[1] - 1, mu * (1 - x[0] ** 2)]]))
+    s = Solver(lib, 2, vdp, rtol=1e-8, atol=1e-8)
+    x = s.run(0.0, T, x0)
+    # x1 is O(1), smooth at T = 1500 (a slow phase); stated tolerance 1e-4 at rtol 1e-8
+    assert abs(x[0] - ref.y[0, -1]) < 1e-4
+    assert s.s.n_accepted < 20000
