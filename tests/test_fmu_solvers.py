@@ -51,6 +51,8 @@ def lib(tmp_path_factory):
     so.bg_ode_bdf.argtypes = [ctypes.POINTER(Ode), RHS, ctypes.c_void_p, ctypes.c_void_p,
                               ctypes.c_double, ctypes.c_double, ctypes.POINTER(ctypes.c_double)]
     so.bg_ode_bdf.restype = ctypes.c_int
+    so.bg_ode_rodas4.argtypes = so.bg_ode_bdf.argtypes[:2] + [JAC] + so.bg_ode_bdf.argtypes[3:]
+    so.bg_ode_rodas4.restype = ctypes.c_int
     return so
 
 
@@ -77,6 +79,21 @@ class Solver:
         xb = (ctypes.c_double * self.n)(*x)
         rc = self.lib.bg_ode_bdf(ctypes.byref(self.s), self.cb, None, None, t0, t1, xb)
         assert rc == 0, f"bg_ode_bdf returned {rc}"
+        return np.array(xb[:])
+
+    def run_rodas4(self, t0, t1, x, jac):
+        """bg_ode_rodas4 with the Jacobian jac(t, x) (an n x n array)."""
+        n = self.n
+
+        def jcb(_ctx, t, xp, out):
+            J = np.asarray(jac(t, np.ctypeslib.as_array(xp, (n,)).copy()), dtype=float).ravel()
+            for i in range(n * n):
+                out[i] = J[i]
+            return 0
+        self.jcb = JAC(jcb)
+        xb = (ctypes.c_double * n)(*x)
+        rc = self.lib.bg_ode_rodas4(ctypes.byref(self.s), self.cb, self.jcb, None, t0, t1, xb)
+        assert rc == 0, f"bg_ode_rodas4 returned {rc}"
         return np.array(xb[:])
 
 
@@ -107,12 +124,18 @@ def test_bdf_stiff_linear_matches_expm(lib, rtol):
 
 
 def test_bdf_forced_linear_split_calls(lib):
-    """x' = A x + b sin(t), many calls with overshoot against expm-based quadrature and one call."""
+    """x' = A x + b sin(t), many calls with overshoot against the exact solution and one call.
+
+    Exact: x = e^{At} (x0 - beta) + alpha sin t + beta cos t, beta = -(I + A^2)^-1 b, alpha = A beta.
+    """
     A = stiff_linear(8, seed=5)
     b = np.linspace(-1, 1, 8)
     fun = lambda t, x: A @ x + b * np.sin(t)  # noqa: E731
     x0 = np.ones(8)
-    ref = solve_ivp(fun, (0, 3), x0, method="Radau", rtol=1e-13, atol=1e-15, jac=lambda t, x: A).y[:, -1]
+    # I + A^2 = (A + iI)(A - iI): two solves (A^2 itself would square the condition number, 1e10)
+    beta = -np.linalg.solve(A + 1j * np.eye(8), np.linalg.solve(A - 1j * np.eye(8), b)).real
+    alpha = A @ beta
+    ref = expm(3.0 * A) @ (x0 - beta) + alpha * np.sin(3.0) + beta * np.cos(3.0)
     one = Solver(lib, 8, fun, rtol=1e-9, atol=1e-11, overshoot=True)
     xa = one.run(0.0, 3.0, x0)
     split = Solver(lib, 8, fun, rtol=1e-9, atol=1e-11, overshoot=True)
@@ -120,7 +143,6 @@ def test_bdf_forced_linear_split_calls(lib):
     ts = np.linspace(0.0, 3.0, 301)
     for a, bb in zip(ts[:-1], ts[1:]):
         x = split.run(a, bb, x)
-        split.s.cont_valid = split.s.cont_valid  # kept by the solver
     assert np.max(np.abs(xa - ref)) < 1e-7
     assert np.max(np.abs(x - ref)) < 1e-7
     # the continuation is used: about as many steps as one call, not 300 restarts
@@ -141,3 +163,16 @@ def test_bdf_van_der_pol_matches_radau(lib):
     # x1 is O(1), smooth at T = 1500 (a slow phase); stated tolerance 1e-4 at rtol 1e-8
     assert abs(x[0] - ref.y[0, -1]) < 1e-4
     assert s.s.n_accepted < 20000
+
+
+def test_rodas4_stiff_linear_needs_row_interchanges(lib):
+    """RODAS4 on the non-normal stiff system: its W = I/(h gamma) - A needs row
+    interchanges in the LU, which the solve used to apply in the wrong order
+    (wrong stages: a wrong result or a collapsing step)."""
+    A = stiff_linear()
+    x0 = np.linspace(1.0, 2.0, A.shape[0])
+    s = Solver(lib, A.shape[0], lambda t, x: A @ x, rtol=1e-8, atol=1e-10)
+    x = s.run_rodas4(0.0, 2.0, x0, lambda t, x: A)
+    exact = expm(2.0 * A) @ x0
+    assert np.max(np.abs(x - exact)) < 100 * 1e-8 * np.max(np.abs(x0))
+    assert s.s.n_accepted < 6000

@@ -742,6 +742,9 @@ int bg_ode_rodas4(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
  * 30 % from the c it was made with, the Jacobian only when Newton fails to
  * converge with a stale one.
  * ---------------------------------------------------------------------- */
+#ifndef BDF_KMAX
+#define BDF_KMAX 5
+#endif
 #define BDF_MAXK 5
 #define BDF_NEWTON_MAXIT 4
 #define BDF_TAG 20261215.0
@@ -760,7 +763,7 @@ static double bdf_err_const(int k)
 }
 
 /* scalars of the BDF continuation, after the vectors (see bdf layout) */
-enum { BQ_TAG, BQ_ORDER, BQ_NEQUAL, BQ_H, BQ_CLU, BQ_LU, BQ_JAC, BQ_N };
+enum { BQ_TAG, BQ_ORDER, BQ_NEQUAL, BQ_H, BQ_CLU, BQ_LU, BQ_JAC, BQ_CRATE, BQ_N };
 
 /* C(s, m) = s (s+1) ... (s+m-1) / m!: the Newton backward basis */
 static double bdf_basis(double s, int m)
@@ -864,13 +867,16 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
     long max_steps = s->max_steps > 0 ? s->max_steps : BG_ODE_DEFAULT_MAX_STEPS;
     double t_stop = s->overshoot ? fmax(t1, s->t_end) : t1;
     double hmax = s->max_step > 0.0 ? s->max_step : HUGE_VAL;
-    const double newton_tol = fmax(10.0 * DBL_EPSILON / s->rtol, fmin(0.03, sqrt(s->rtol)));
+    const double newton_tol = fmax(10.0 * DBL_EPSILON / s->rtol, 0.03);
     int rc;
 
     const int mine = q[BQ_TAG] == BDF_TAG;
     int jac_ok = mine && q[BQ_JAC] != 0.0;  /* J holds a Jacobian of this model (maybe stale) */
     int lu_ok = jac_ok && q[BQ_LU] != 0.0;
     double c_lu = q[BQ_CLU];
+    /* the Newton contraction rate seen so far (1: unknown), CVODE's crate: with it,
+     * one iteration may suffice */
+    double crate = jac_ok && q[BQ_CRATE] > 0.0 ? q[BQ_CRATE] : 1.0;
     int k, n_equal;
     double t, h;
     if (mine && s->cont_valid && s->t_prev <= t0 && t0 <= s->t_a) {
@@ -898,7 +904,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
     }
     q[BQ_TAG] = 0.0;  /* until the continuation is consistent again */
     s->cont_valid = s->f0_valid = s->dense_valid = 0;
-    int jac_current = 0, n_fail = 0;
+    int jac_current = 0, n_fail = 0, n_err_fail = 0;
     long steps = 0;
 
     for (;;) {
@@ -929,6 +935,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
             if (rc != 0) { rc = classify(s, rc, t, 1); return rc ? rc : BG_ODE_NONFINITE; }
             jac_ok = jac_current = 1;
             lu_ok = 0;
+            crate = 1.0;
         }
         if (!lu_ok || fabs(c / c_lu - 1.0) > 0.3) {
             for (size_t i = 0; i < (size_t)n * n; ++i) LU[i] = -c * J[i];
@@ -964,10 +971,12 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
             if (!isfinite(dn)) break;
             if (it > 0) {
                 rate = dn / dy_old;
+                crate = fmax(0.3 * crate, rate);
                 if (rate >= 1.0 || pow(rate, BDF_NEWTON_MAXIT - it) / (1.0 - rate) * dn > newton_tol) break;
             }
             for (int i = 0; i < n; ++i) { y[i] += dy[i]; d[i] += dy[i]; }
-            if (dn == 0.0 || (rate > 0.0 && rate / (1.0 - rate) * dn < newton_tol)) { converged = 1; ++it; break; }
+            const double cr = fmin(crate, 0.9);
+            if (dn == 0.0 || cr / (1.0 - cr) * dn < newton_tol) { converged = 1; ++it; break; }
             dy_old = dn;
         }
         if (!converged) {
@@ -976,18 +985,16 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
 #endif
             s->n_rejected++;
             if (++n_fail > BG_ODE_MAX_SOFT_RETRIES) { s->t_fail = t; return BG_ODE_NONFINITE; }
-            if (!jac_current) {
-                jac_ok = 0;  /* a fresh Jacobian, same step */
-                continue;
-            }
-            if (c != c_lu) { lu_ok = 0; continue; }  /* a fresh LU first */
+            /* the same step again: with the LU for this c, then with a fresh Jacobian */
+            if (c != c_lu) { lu_ok = 0; continue; }
+            if (!jac_current) { jac_ok = 0; continue; }
             bdf_rescale(n, k, 0.5, D, tmp);
             h *= 0.5;
             n_equal = 0;
             continue;
         }
         /* error estimate */
-        const double safety = 0.9 * (2 * BDF_NEWTON_MAXIT + 1) / (2 * BDF_NEWTON_MAXIT + it);
+        const double safety = 0.9 * (2 * BDF_NEWTON_MAXIT + 1) / (2 * BDF_NEWTON_MAXIT + it + 1);
         for (int i = 0; i < n; ++i) {
             sc[i] = s->atol + s->rtol * fmax(fabs(D[0][i]), fabs(y[i]));
             dy[i] = bdf_err_const(k) * d[i];
@@ -1000,13 +1007,16 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
 #endif
             s->n_rejected++;
             double fac = en == HUGE_VAL ? 0.2 : fmax(0.2, safety * pow(en, -1.0 / (k + 1)));
+            /* repeated failures (CVODE's rule; also where order k is unstable for
+             * the step, near the imaginary axis for k >= 3): one order less */
+            if (++n_err_fail >= 2 && k > 1) --k;
             bdf_rescale(n, k, fac, D, tmp);
             h *= fac;
             n_equal = 0;
             continue;
         }
         /* accepted */
-        n_fail = 0;
+        n_fail = n_err_fail = 0;
         s->n_accepted++;
         double t_old = t;
         t = tn;
@@ -1031,13 +1041,13 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
                 for (int i = 0; i < n; ++i) dy[i] = bdf_err_const(k - 1) * D[k][i];
                 em = bdf_norm(s, dy, sc);
             }
-            if (k < BDF_MAXK) {
+            if (k < BDF_KMAX) {
                 for (int i = 0; i < n; ++i) dy[i] = bdf_err_const(k + 1) * D[k + 2][i];
                 ep = bdf_norm(s, dy, sc);
             }
             double fm = k > 1 ? (em > 0.0 ? pow(em, -1.0 / k) : 10.0) : 0.0;
             double f0 = en > 0.0 ? pow(en, -1.0 / (k + 1)) : 10.0;
-            double fp = k < BDF_MAXK ? (ep > 0.0 ? pow(ep, -1.0 / (k + 2)) : 10.0) : 0.0;
+            double fp = k < BDF_KMAX ? (ep > 0.0 ? pow(ep, -1.0 / (k + 2)) : 10.0) : 0.0;
             int dk = 0;
             double best = f0;
             if (fm > best) { best = fm; dk = -1; }
@@ -1061,6 +1071,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
             q[BQ_CLU] = c_lu;
             q[BQ_LU] = lu_ok;
             q[BQ_JAC] = jac_ok;
+            q[BQ_CRATE] = crate;
             q[BQ_TAG] = BDF_TAG;
             s->cont_valid = 1;
             return BG_ODE_OK;
