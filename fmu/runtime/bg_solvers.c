@@ -552,6 +552,22 @@ static int lu_factor(int n, double *A, int *piv)
     return 0;
 }
 
+/* sum_{k<m} a[k] b[k] with four partial sums (the dependency chain of one sum
+ * would bound the speed) */
+static double dot(int m, const double *a, const double *b)
+{
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+    int k = 0;
+    for (; k + 4 <= m; k += 4) {
+        s0 += a[k] * b[k];
+        s1 += a[k + 1] * b[k + 1];
+        s2 += a[k + 2] * b[k + 2];
+        s3 += a[k + 3] * b[k + 3];
+    }
+    for (; k < m; ++k) s0 += a[k] * b[k];
+    return (s0 + s1) + (s2 + s3);
+}
+
 static void lu_solve(int n, const double *LU, const int *piv, double *b)
 {
     /* lu_factor swaps whole rows (L's columns too), so L is stored in the
@@ -560,12 +576,11 @@ static void lu_solve(int n, const double *LU, const int *piv, double *b)
         int p = piv[k];
         if (p != k) { double t = b[k]; b[k] = b[p]; b[p] = t; }
     }
-    for (int k = 0; k < n; ++k)
-        for (int i = k + 1; i < n; ++i) b[i] -= LU[i * n + k] * b[k];
+    for (int i = 1; i < n; ++i)  /* row by row: contiguous in the row-major LU */
+        b[i] -= dot(i, LU + (size_t)i * n, b);
     for (int i = n - 1; i >= 0; --i) {
-        double sum = b[i];
-        for (int j = i + 1; j < n; ++j) sum -= LU[i * n + j] * b[j];
-        b[i] = sum / LU[i * n + i];
+        const double *row = LU + (size_t)i * n;
+        b[i] = (b[i] - dot(n - 1 - i, row + i + 1, b + i + 1)) / row[i];
     }
 }
 
@@ -748,6 +763,9 @@ int bg_ode_rodas4(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
 #define BDF_MAXK 5
 #define BDF_NEWTON_MAXIT 4
 #define BDF_TAG 20261215.0
+#ifdef BDF_DEBUG
+long bdf_n_lu = 0;
+#endif
 static const double bdf_kappa[BDF_MAXK + 1] = {0.0, -0.1850, -1.0 / 9.0, -0.0823, -0.0415, 0.0};
 
 static double bdf_gamma(int k)
@@ -940,6 +958,9 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
         if (!lu_ok || fabs(c / c_lu - 1.0) > 0.3) {
             for (size_t i = 0; i < (size_t)n * n; ++i) LU[i] = -c * J[i];
             for (int i = 0; i < n; ++i) LU[(size_t)i * n + i] += 1.0;
+#ifdef BDF_DEBUG
+            bdf_n_lu++;
+#endif
             if (lu_factor(n, LU, piv)) {
                 lu_ok = 0;
                 s->n_rejected++;
