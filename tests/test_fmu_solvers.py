@@ -176,3 +176,44 @@ def test_rodas4_stiff_linear_needs_row_interchanges(lib):
     exact = expm(2.0 * A) @ x0
     assert np.max(np.abs(x - exact)) < 100 * 1e-8 * np.max(np.abs(x0))
     assert s.s.n_accepted < 6000
+
+
+# ---------------------------------------------------------------------------
+# through an FMU (fmpy, Co-Simulation, _solver = 3)
+# ---------------------------------------------------------------------------
+
+@pytest.fixture(scope="module")
+def osc_fmu(tmp_path_factory):
+    pytest.importorskip("fmpy")
+    from test_fmu_runtime import build_fmu, oscillator_description, source
+    return build_fmu(source("oscillator.c"), oscillator_description(),
+                     tmp_path_factory.mktemp("fmu") / "oscillator.fmu")
+
+
+def _cs(fmu, solver, interval, **start):
+    from fmpy import simulate_fmu
+    r = simulate_fmu(str(fmu), fmi_type="CoSimulation", stop_time=2.0, output_interval=interval,
+                     start_values={"_solver": solver, "_rtol": 1e-9, "_atol": 1e-11, **start},
+                     output=["position", "_n_steps"])
+    return r
+
+
+@pytest.mark.parametrize("interval", [0.01, 0.0137])
+def test_fmu_bdf_oscillator_matches_analytic(osc_fmu, interval):
+    from test_fmu_runtime import oscillator_exact
+    r = _cs(osc_fmu, 3, interval)
+    q, _ = oscillator_exact(r["time"])
+    assert np.max(np.abs(r["position"] - q)) < 1e-6  # |q| <= 1; stated: 1e-6 at rtol 1e-9
+
+
+def test_fmu_bdf_stiff_damper_few_steps(osc_fmu):
+    """R = 1e4 N s/m on m = 1 kg: eigenvalues -1e4 and -1e-3 s^-1.  BDF takes far fewer
+    steps than Dormand-Prince 5(4), whose step is bounded by stability (3.3 / 1e4 s)."""
+    from test_fmu_runtime import oscillator_exact
+    rb = _cs(osc_fmu, 3, 0.01, **{"damper.R": 1e4})
+    rd = _cs(osc_fmu, 0, 0.01, **{"damper.R": 1e4})
+    q, _ = oscillator_exact(rb["time"], c=1e4)
+    assert np.max(np.abs(rb["position"] - q)) < 1e-7
+    assert np.max(np.abs(rd["position"] - q)) < 1e-7
+    assert rd["_n_steps"][-1] > 2.0 * 1e4 / 3.5  # explicit: stability-bound
+    assert rb["_n_steps"][-1] < rd["_n_steps"][-1] / 10
