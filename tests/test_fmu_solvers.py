@@ -217,3 +217,43 @@ def test_fmu_bdf_stiff_damper_few_steps(osc_fmu):
     assert np.max(np.abs(rd["position"] - q)) < 1e-7
     assert rd["_n_steps"][-1] > 2.0 * 1e4 / 3.5  # explicit: stability-bound
     assert rb["_n_steps"][-1] < rd["_n_steps"][-1] / 10
+
+
+@pytest.mark.parametrize("damping", [0.5, 1e4])
+def test_fmu_bdf_sampled_input_matches_exact(osc_fmu, damping):
+    """A sampled force F_k = sin(3 t_k), held over each 10 ms step (it changes at every
+    communication point, so each step starts from the kept history re-anchored at t_k),
+    against the exact discretisation x_{k+1} = e^{AT} x_k + A^-1 (e^{AT} - I) B F_k
+    (states p, q; A = [[-R/m, -k], [1/m, 0]], B = [1, 0]; m = 1, k = 10)."""
+    from fmpy import extract, read_model_description
+    from fmpy.fmi2 import FMU2Slave
+
+    md = read_model_description(str(osc_fmu))
+    vr = {v.name: v.valueReference for v in md.modelVariables}
+    fmu = FMU2Slave(guid=md.guid, unzipDirectory=extract(str(osc_fmu)),
+                    modelIdentifier=md.coSimulation.modelIdentifier, instanceName="sampled")
+    fmu.instantiate()
+    fmu.setupExperiment(startTime=0.0)
+    fmu.enterInitializationMode()
+    fmu.setInteger([vr["_solver"]], [3])
+    fmu.setReal([vr["_rtol"], vr["_atol"], vr["damper.R"]], [1e-9, 1e-11, damping])
+    fmu.exitInitializationMode()
+    T, n = 0.01, 200
+    A = np.array([[-damping, -10.0], [1.0, 0.0]])
+    E = expm(A * T)
+    G = np.linalg.solve(A, E - np.eye(2)) @ np.array([1.0, 0.0])
+    x = np.array([0.0, 1.0])
+    err = 0.0
+    for k in range(n):
+        F = np.sin(3.0 * k * T)
+        fmu.setReal([vr["F"]], [F])
+        fmu.doStep(k * T, T)
+        x = E @ x + G * F
+        err = max(err, abs(fmu.getReal([vr["position"]])[0] - x[1]))
+    steps = fmu.getInteger([vr["_n_steps"]])[0]
+    fmu.terminate()
+    fmu.freeInstance()
+    # |q| <= 1; stated: 3e-7 at rtol 1e-9 (a global error over 200 jumps of dx/dt)
+    assert err < 3e-7
+    if damping < 1.0:  # (R = 1e4: each jump starts a boundary layer of 1e-4 s to resolve)
+        assert steps < 20 * n

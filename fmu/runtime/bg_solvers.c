@@ -762,6 +762,12 @@ int bg_ode_rodas4(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
 #endif
 #define BDF_MAXK 5
 #define BDF_NEWTON_MAXIT 4
+#ifndef BDF_REANCHOR
+#define BDF_REANCHOR 1
+#endif
+#ifndef BDF_LU_DRIFT
+#define BDF_LU_DRIFT 0.3
+#endif
 #define BDF_TAG 20261215.0
 #ifdef BDF_DEBUG
 long bdf_n_lu = 0;
@@ -823,6 +829,37 @@ static void bdf_interp(int n, int k, double s, double **D, double *x)
         double b = bdf_basis(s, j);
         for (int q = 0; q < n; ++q) x[q] += b * D[j][q];
     }
+}
+
+/* Re-expresses the kept polynomial P (order k, step h, point t_a) on the
+ * grid t0, t0 - h, ..., t0 - k h: D[j] <- nabla^j P(t0); D[k+1], D[k+2] <- 0.
+ * Only when P(t0) is the caller's x (to 1e-6 of the error scale): else
+ * returns 0 and changes nothing.  vals: (k+1) n doubles. */
+static int bdf_reanchor(const bg_ode *s, const double *q, double **D, double *vals, double t0,
+                        const double *x)
+{
+    const int n = s->n, k = (int)q[BQ_ORDER];
+    const double h = q[BQ_H];
+    if (k < 1 || k > BDF_MAXK || !(h > 0.0)) return 0;
+    for (int l = 0; l <= k; ++l) bdf_interp(n, k, (t0 - l * h - s->t_a) / h, D, vals + (size_t)l * n);
+    for (int i = 0; i < n; ++i) {
+        double sc = s->atol + s->rtol * fabs(x[i]);
+        if (!(fabs(vals[i] - x[i]) <= 1e-6 * sc)) return 0;
+    }
+    for (int j = 0; j <= k; ++j) {
+        double bin = 1.0;  /* binom(j, l) */
+        for (int i = 0; i < n; ++i) D[j][i] = 0.0;
+        for (int l = 0; l <= j; ++l) {
+            const double c = (l & 1) ? -bin : bin;
+            const double *v = vals + (size_t)l * n;
+            for (int i = 0; i < n; ++i) D[j][i] += c * v[i];
+            bin = bin * (j - l) / (l + 1);
+        }
+    }
+    memcpy(D[0], x, (size_t)n * sizeof(double));
+    memset(D[k + 1], 0, (size_t)n * sizeof(double));
+    memset(D[k + 2], 0, (size_t)n * sizeof(double));
+    return 1;
 }
 
 static double bdf_norm(const bg_ode *s, const double *v, const double *scale)
@@ -895,7 +932,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
     /* the Newton contraction rate seen so far (1: unknown), CVODE's crate: with it,
      * one iteration may suffice */
     double crate = jac_ok && q[BQ_CRATE] > 0.0 ? q[BQ_CRATE] : 1.0;
-    int k, n_equal;
+    int k, n_equal, raise_block = 0;
     double t, h;
     if (mine && s->cont_valid && s->t_prev <= t0 && t0 <= s->t_a) {
         t = s->t_a;
@@ -905,6 +942,31 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
         if (t1 <= t) {
             bdf_interp(n, k, (t1 - t) / h, D, x);
             return BG_ODE_OK;
+        }
+    } else if (BDF_REANCHOR && mine && s->t_prev <= t0 && t0 <= s->t_a && bdf_reanchor(s, q, D, tmp, t0, x)) {
+        /* the inputs (or the parameters) changed at t0, on the last step: the
+         * kept polynomial is still the past of this solution (x is continuous),
+         * so the steps go on at the same order from t0 (a jump of dx/dt shows
+         * in the error estimate, which then cuts the step and the order) */
+        t = t0;
+        k = (int)q[BQ_ORDER];
+        h = q[BQ_H];
+        /* D[0..k] are differences on an equal grid (by construction): the order
+         * and step may change after one step; not to order k+1 before
+         * D[k+1], D[k+2] are again differences of steps taken */
+        n_equal = k;
+        raise_block = k + 2;
+        /* the new dx/dt at t0 (the inputs changed): the polynomial's slope
+         * there, sum_j D[j] / (j h), is replaced by it (a linear term added:
+         * D[1] only), so that the history has no kink at t0 */
+        s->n_rhs++;
+        rc = classify(s, f(ctx, t0, x, fv), t0, 1);
+        if (rc) return rc;
+        if (!all_finite(n, fv)) { s->t_fail = t0; return BG_ODE_NONFINITE; }
+        for (int i = 0; i < n; ++i) {
+            double slope = 0.0;
+            for (int j = 1; j <= k; ++j) slope += D[j][i] / j;
+            D[1][i] += h * fv[i] - slope;
         }
     } else {
         t = t0;
@@ -923,6 +985,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
     q[BQ_TAG] = 0.0;  /* until the continuation is consistent again */
     s->cont_valid = s->f0_valid = s->dense_valid = 0;
     int jac_current = 0, n_fail = 0, n_err_fail = 0;
+    double h_free = 0.0;
     long steps = 0;
 
     for (;;) {
@@ -930,7 +993,11 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
         /* the step may not pass t_stop nor exceed hmax */
         double hnew = h;
         if (hnew > hmax) hnew = hmax;
-        if (t + hnew > t_stop || t + 1.0001 * hnew >= t_stop) hnew = t_stop - t;
+        h_free = 0.0;
+        if (t + hnew > t_stop || t + 1.0001 * hnew >= t_stop) {
+            h_free = hnew;  /* the step it would have been */
+            hnew = t_stop - t;
+        }
         if (hnew != h) {
             bdf_rescale(n, k, hnew / h, D, tmp);
             h = hnew;
@@ -955,7 +1022,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
             lu_ok = 0;
             crate = 1.0;
         }
-        if (!lu_ok || fabs(c / c_lu - 1.0) > 0.3) {
+        if (!lu_ok || fabs(c / c_lu - 1.0) > BDF_LU_DRIFT) {
             for (size_t i = 0; i < (size_t)n * n; ++i) LU[i] = -c * J[i];
             for (int i = 0; i < n; ++i) LU[(size_t)i * n + i] += 1.0;
 #ifdef BDF_DEBUG
@@ -1030,7 +1097,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
             double fac = en == HUGE_VAL ? 0.2 : fmax(0.2, safety * pow(en, -1.0 / (k + 1)));
             /* repeated failures (CVODE's rule; also where order k is unstable for
              * the step, near the imaginary axis for k >= 3): one order less */
-            if (++n_err_fail >= 2 && k > 1) --k;
+            if (++n_err_fail >= 2 && k > 2) --k;
             bdf_rescale(n, k, fac, D, tmp);
             h *= fac;
             n_equal = 0;
@@ -1049,6 +1116,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
             for (int i = 0; i < n; ++i) D[j][i] += D[j + 1][i];
         jac_current = 0;
         n_equal++;
+        raise_block--;
         int done = t >= t1;
         if (done) {
             /* x(t1) before any change of the step or the order */
@@ -1062,13 +1130,13 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
                 for (int i = 0; i < n; ++i) dy[i] = bdf_err_const(k - 1) * D[k][i];
                 em = bdf_norm(s, dy, sc);
             }
-            if (k < BDF_KMAX) {
+            if (k < BDF_KMAX && raise_block <= 0) {
                 for (int i = 0; i < n; ++i) dy[i] = bdf_err_const(k + 1) * D[k + 2][i];
                 ep = bdf_norm(s, dy, sc);
             }
             double fm = k > 1 ? (em > 0.0 ? pow(em, -1.0 / k) : 10.0) : 0.0;
             double f0 = en > 0.0 ? pow(en, -1.0 / (k + 1)) : 10.0;
-            double fp = k < BDF_KMAX ? (ep > 0.0 ? pow(ep, -1.0 / (k + 2)) : 10.0) : 0.0;
+            double fp = k < BDF_KMAX && raise_block <= 0 ? (ep > 0.0 ? pow(ep, -1.0 / (k + 2)) : 10.0) : 0.0;
             int dk = 0;
             double best = f0;
             if (fm > best) { best = fm; dk = -1; }
@@ -1082,6 +1150,14 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
             }
         }
         if (done) {
+            /* a last step cut short to end on t1 (inputs that change at every
+             * communication point): the next call starts from the step it
+             * would have been, not from the remainder */
+            if (h_free > h) {
+                bdf_rescale(n, k, h_free / h, D, tmp);
+                h = h_free;
+                n_equal = 0;
+            }
             s->t_prev = t_old;
             s->t_a = t;
             s->h_a = t - t_old;
