@@ -257,3 +257,34 @@ def test_fmu_bdf_sampled_input_matches_exact(osc_fmu, damping):
     assert err < 3e-7
     if damping < 1.0:  # (R = 1e4: each jump starts a boundary layer of 1e-4 s to resolve)
         assert steps < 20 * n
+
+
+def test_bdf_mechanical_form_matches_expm(lib):
+    """x = (v, q, r): v' = -M^-1 (K q + C v), q' = S v (S = diag(1, 30, 1, 0.05, 1, 3): rows
+    with one nonzero, which the Newton solve eliminates), r' = q_0 (a row whose only
+    entry is a kinematic row's: kept).  Stiff damping (eigenvalues to about -1e4)."""
+    rng = np.random.default_rng(7)
+    m = 6
+    L = rng.standard_normal((m, m))
+    Minv = np.linalg.inv(np.eye(m) + 0.1 * L @ L.T)
+    S = np.diag([1.0, 30.0, 1.0, 0.05, 1.0, 3.0])
+    c = np.logspace(0, 4.5, m)
+    C = np.diag(c)
+    K = np.diag(0.1 * c ** 2 / np.diag(S))  # stiff springs too: the eliminated rows matter
+    n = 2 * m + 1
+    A = np.zeros((n, n))
+    A[:m, :m] = -Minv @ C
+    A[:m, m:2 * m] = -Minv @ K
+    A[m:2 * m, :m] = S
+    A[2 * m, m] = 1.0
+    assert np.min(np.linalg.eigvals(A).real) < -1e3
+    x0 = np.concatenate([np.zeros(m), np.linspace(0.5, 1.0, m), [0.0]])
+    s = Solver(lib, n, lambda t, x: A @ x, rtol=1e-9, atol=1e-11)
+    x = s.run(0.0, 2.0, x0)
+    exact = expm(2.0 * A) @ x0
+    assert np.max(np.abs(x - exact)) < 100 * 1e-9  # |x| <= 1; stated: 100 rtol
+    # the eliminated Newton solve is exact for a linear system: one Jacobian, one or two
+    # iterations per step (1950 steps, 2118 evaluations; a solve that drops the c^2 term
+    # or S in the back-substitution: 4000-12400 steps)
+    assert s.s.n_jac <= 2
+    assert s.s.n_accepted < 3000 and s.s.n_rhs < 4000

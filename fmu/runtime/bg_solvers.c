@@ -18,7 +18,7 @@
 size_t bg_ode_work_doubles(int n)
 {
     size_t m = (size_t)(n > 0 ? n : 1);
-    return 27 * m + 2 * m * m + 8;
+    return 27 * m + 2 * m * m + 24;
 }
 
 const char *bg_ode_strerror(int code)
@@ -787,7 +787,7 @@ static double bdf_err_const(int k)
 }
 
 /* scalars of the BDF continuation, after the vectors (see bdf layout) */
-enum { BQ_TAG, BQ_ORDER, BQ_NEQUAL, BQ_H, BQ_CLU, BQ_LU, BQ_JAC, BQ_CRATE, BQ_N };
+enum { BQ_TAG, BQ_ORDER, BQ_NEQUAL, BQ_H, BQ_CLU, BQ_LU, BQ_JAC, BQ_CRATE, BQ_NK, BQ_N };
 
 /* C(s, m) = s (s+1) ... (s+m-1) / m!: the Newton backward basis */
 static double bdf_basis(double s, int m)
@@ -862,6 +862,77 @@ static int bdf_reanchor(const bg_ode *s, const double *q, double **D, double *va
     return 1;
 }
 
+/* Kinematic rows of J: row i whose only nonzero is a_i = J[i][sigma_i] in a
+ * column sigma_i that is not itself such a row (dq/dt = v: the top half of a
+ * mechanical model's Jacobian).  Their unknowns are eliminated from the
+ * Newton system (bdf_build, bdf_solve): Delta_i = r_i + c a_i Delta_sigma_i,
+ * which leaves the other n - nk rows.  sig[i] = sigma_i or -1; pos[m] = the
+ * compact index of a remaining row m, or -1.  Returns nk. */
+static int bdf_kinematic(int n, const double *J, double *sig, double *a, double *pos)
+{
+    for (int i = 0; i < n; ++i) {
+        int col = -1, cnt = 0;
+        const double *row = J + (size_t)i * n;
+        for (int j = 0; j < n && cnt < 2; ++j)
+            if (row[j] != 0.0) { col = j; ++cnt; }
+        sig[i] = (cnt == 1 && col != i) ? col : -1;
+        a[i] = cnt == 1 ? row[col] : 0.0;
+    }
+    for (int i = 0; i < n; ++i)
+        if (sig[i] >= 0 && sig[(int)sig[i]] >= 0) sig[i] = -1;
+    int nk = 0, m = 0;
+    for (int i = 0; i < n; ++i) {
+        if (sig[i] >= 0) { ++nk; pos[i] = -1; }
+        else pos[i] = m++;
+    }
+    return nk;
+}
+
+/* W = the Newton matrix I - c J, reduced by the kinematic rows when nk > 0:
+ * on the remaining rows m, columns j: delta_mj - c J_mj - c^2 sum_{i kin,
+ * sigma_i = j} J_mi a_i (n - nk square, row-major) */
+static void bdf_build(int n, int nk, double c, const double *J, const double *sig,
+                      const double *a, const double *pos, double *W)
+{
+    if (nk == 0) {
+        for (size_t i = 0; i < (size_t)n * n; ++i) W[i] = -c * J[i];
+        for (int i = 0; i < n; ++i) W[(size_t)i * n + i] += 1.0;
+        return;
+    }
+    const int nn = n - nk;
+    for (int m = 0; m < n; ++m) {
+        if (pos[m] < 0) continue;
+        double *wr = W + (size_t)pos[m] * nn;
+        const double *jr = J + (size_t)m * n;
+        for (int j = 0; j < n; ++j)
+            if (pos[j] >= 0) wr[(int)pos[j]] = -c * jr[j];
+        for (int i = 0; i < n; ++i)
+            if (sig[i] >= 0 && jr[i] != 0.0) wr[(int)pos[(int)sig[i]]] -= c * c * jr[i] * a[i];
+        wr[(int)pos[m]] += 1.0;
+    }
+}
+
+/* b <- W^-1 b for bdf_build's W (c: the c it was built with); tmp: n doubles */
+static void bdf_solve(int n, int nk, double c, const double *J, const double *sig,
+                      const double *a, const double *pos, const double *LU, const int *piv,
+                      double *b, double *tmp)
+{
+    if (nk == 0) { lu_solve(n, LU, piv, b); return; }
+    for (int m = 0; m < n; ++m) {
+        if (pos[m] < 0) continue;
+        const double *jr = J + (size_t)m * n;
+        double acc = b[m];
+        for (int i = 0; i < n; ++i)
+            if (sig[i] >= 0) acc += c * jr[i] * b[i];
+        tmp[(int)pos[m]] = acc;
+    }
+    lu_solve(n - nk, LU, piv, tmp);
+    for (int m = 0; m < n; ++m)
+        if (pos[m] >= 0) b[m] = tmp[(int)pos[m]];
+    for (int i = 0; i < n; ++i)
+        if (sig[i] >= 0) b[i] += c * a[i] * b[(int)sig[i]];
+}
+
 static double bdf_norm(const bg_ode *s, const double *v, const double *scale)
 {
     double sum = 0.0;
@@ -909,7 +980,8 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
 {
     const int n = s->n;
     if (n <= 0 || !(t1 > t0)) return BG_ODE_OK;
-    /* layout: J, LU (n*n each), D[0..7], tmp (5n), p, d, y, fv, dy, sc, then the scalars */
+    /* layout: J, LU (n*n each), D[0..7], tmp (5n), p, d, y, fv, dy, sc, the scalars (16),
+     * then sig, a, pos, tmp of bdf_kinematic (4n) */
     double *w = s->work;
     double *J = w, *LU = w + (size_t)n * n;
     double *D[BDF_MAXK + 3];
@@ -918,6 +990,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
     double *tmp = v0 + 8 * (size_t)n;
     double *p = tmp + 5 * (size_t)n, *d = p + n, *y = d + n, *fv = y + n, *dy = fv + n, *sc = dy + n;
     double *q = sc + n;  /* BQ_N scalars */
+    double *ksig = q + 16, *ka = ksig + n, *kpos = ka + n, *ktmp = kpos + n;  /* bdf_kinematic */
     int *piv = s->iwork;
     long max_steps = s->max_steps > 0 ? s->max_steps : BG_ODE_DEFAULT_MAX_STEPS;
     double t_stop = s->overshoot ? fmax(t1, s->t_end) : t1;
@@ -932,6 +1005,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
     /* the Newton contraction rate seen so far (1: unknown), CVODE's crate: with it,
      * one iteration may suffice */
     double crate = jac_ok && q[BQ_CRATE] > 0.0 ? q[BQ_CRATE] : 1.0;
+    int nk = jac_ok ? (int)q[BQ_NK] : 0;  /* kinematic rows of J (bdf_kinematic) */
     int k, n_equal, raise_block = 0;
     double t, h;
     if (mine && s->cont_valid && s->t_prev <= t0 && t0 <= s->t_a) {
@@ -1018,17 +1092,20 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
         if (!jac_ok) {
             rc = bdf_jacobian(s, f, jac, ctx, t, D[0], J, y, fv, dy);
             if (rc != 0) { rc = classify(s, rc, t, 1); return rc ? rc : BG_ODE_NONFINITE; }
+            nk = bdf_kinematic(n, J, ksig, ka, kpos);
+#ifdef BDF_DEBUG
+            fprintf(stderr, "jacobian at t=%g: %d kinematic rows of %d\n", t, nk, n);
+#endif
             jac_ok = jac_current = 1;
             lu_ok = 0;
             crate = 1.0;
         }
         if (!lu_ok || fabs(c / c_lu - 1.0) > BDF_LU_DRIFT) {
-            for (size_t i = 0; i < (size_t)n * n; ++i) LU[i] = -c * J[i];
-            for (int i = 0; i < n; ++i) LU[(size_t)i * n + i] += 1.0;
+            bdf_build(n, nk, c, J, ksig, ka, kpos, LU);
 #ifdef BDF_DEBUG
             bdf_n_lu++;
 #endif
-            if (lu_factor(n, LU, piv)) {
+            if (lu_factor(n - nk, LU, piv)) {
                 lu_ok = 0;
                 s->n_rejected++;
                 if (++n_fail > BG_ODE_MAX_SOFT_RETRIES) { s->t_fail = t; return BG_ODE_SINGULAR; }
@@ -1054,7 +1131,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
                 break;
             }
             for (int i = 0; i < n; ++i) dy[i] = c * fv[i] - tmp[i] - d[i];
-            lu_solve(n, LU, piv, dy);
+            bdf_solve(n, nk, c_lu, J, ksig, ka, kpos, LU, piv, dy, ktmp);
             double dn = bdf_norm(s, dy, sc);
             if (!isfinite(dn)) break;
             if (it > 0) {
@@ -1169,6 +1246,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
             q[BQ_LU] = lu_ok;
             q[BQ_JAC] = jac_ok;
             q[BQ_CRATE] = crate;
+            q[BQ_NK] = nk;
             q[BQ_TAG] = BDF_TAG;
             s->cont_valid = 1;
             return BG_ODE_OK;
