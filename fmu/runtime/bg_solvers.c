@@ -757,6 +757,10 @@ int bg_ode_rodas4(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
  * 30 % from the c it was made with, the Jacobian only when Newton fails to
  * converge with a stale one.
  * ---------------------------------------------------------------------- */
+/* compile-time knobs, for measurements (bench and tests use the defaults):
+ * BDF_KMAX the highest order used, BDF_REANCHOR 0 restarts at order 1 after
+ * a change of the inputs, BDF_LU_DRIFT the drift of h/alpha that makes a new
+ * LU, BDF_DEBUG prints Newton and error-test failures on stderr */
 #ifndef BDF_KMAX
 #define BDF_KMAX 5
 #endif
