@@ -1,6 +1,6 @@
 /*
- * bg_solvers.c -- Dormand-Prince 5(4), Dormand-Prince 8(5,3) and RODAS4 with
- * step-size control.
+ * bg_solvers.c -- Dormand-Prince 5(4), Dormand-Prince 8(5,3), RODAS4 and a
+ * variable-order BDF with step-size control.
  * See bg_solvers.h for the interface.  Plain C99, only <math.h>.
  */
 #include "bg_solvers.h"
