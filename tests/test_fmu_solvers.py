@@ -206,11 +206,12 @@ def test_fmu_bdf_oscillator_matches_analytic(osc_fmu, interval):
     assert np.max(np.abs(r["position"] - q)) < 1e-6  # |q| <= 1; stated: 1e-6 at rtol 1e-9
 
 
-def test_fmu_bdf_stiff_damper_few_steps(osc_fmu):
+@pytest.mark.parametrize("solver", [3, 4])
+def test_fmu_bdf_stiff_damper_few_steps(osc_fmu, solver):
     """R = 1e4 N s/m on m = 1 kg: eigenvalues -1e4 and -1e-3 s^-1.  BDF takes far fewer
     steps than Dormand-Prince 5(4), whose step is bounded by stability (3.3 / 1e4 s)."""
     from test_fmu_runtime import oscillator_exact
-    rb = _cs(osc_fmu, 3, 0.01, **{"damper.R": 1e4})
+    rb = _cs(osc_fmu, solver, 0.01, **{"damper.R": 1e4})  # 4: held inputs, BDF throughout
     rd = _cs(osc_fmu, 0, 0.01, **{"damper.R": 1e4})
     q, _ = oscillator_exact(rb["time"], c=1e4)
     assert np.max(np.abs(rb["position"] - q)) < 1e-7
@@ -219,8 +220,8 @@ def test_fmu_bdf_stiff_damper_few_steps(osc_fmu):
     assert rb["_n_steps"][-1] < rd["_n_steps"][-1] / 10
 
 
-@pytest.mark.parametrize("damping", [0.5, 1e4])
-def test_fmu_bdf_sampled_input_matches_exact(osc_fmu, damping):
+@pytest.mark.parametrize("solver, damping", [(3, 0.5), (3, 1e4), (4, 0.5), (4, 1e4)])
+def test_fmu_bdf_sampled_input_matches_exact(osc_fmu, solver, damping):
     """A sampled force F_k = sin(3 t_k), held over each 10 ms step (it changes at every
     communication point, so each step starts from the kept history re-anchored at t_k),
     against the exact discretisation x_{k+1} = e^{AT} x_k + A^-1 (e^{AT} - I) B F_k
@@ -235,7 +236,7 @@ def test_fmu_bdf_sampled_input_matches_exact(osc_fmu, damping):
     fmu.instantiate()
     fmu.setupExperiment(startTime=0.0)
     fmu.enterInitializationMode()
-    fmu.setInteger([vr["_solver"]], [3])
+    fmu.setInteger([vr["_solver"]], [solver])
     fmu.setReal([vr["_rtol"], vr["_atol"], vr["damper.R"]], [1e-9, 1e-11, damping])
     fmu.exitInitializationMode()
     T, n = 0.01, 200
@@ -255,7 +256,10 @@ def test_fmu_bdf_sampled_input_matches_exact(osc_fmu, damping):
     fmu.freeInstance()
     # |q| <= 1; stated: 3e-7 at rtol 1e-9 (a global error over 200 jumps of dx/dt)
     assert err < 3e-7
-    if damping < 1.0:  # (R = 1e4: each jump starts a boundary layer of 1e-4 s to resolve)
+    if solver == 4:  # DOP853 in every call after a change: a few steps per communication step,
+        # (R = 1e4: its stability bound, 0.01 s / (6.4 / 1e4 s^-1) = 16 steps; BDF alone: ~70)
+        assert steps < (5 * n if damping < 1.0 else 30 * n)
+    elif damping < 1.0:  # (R = 1e4: each jump starts a boundary layer of 1e-4 s to resolve)
         assert steps < 20 * n
 
 

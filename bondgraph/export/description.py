@@ -662,8 +662,9 @@ def render_model_description(description: FmuDescription,
             {"unit": "s", "start": _num(s.max_step), "min": "0"})
         var("_solver", lay.solver, tun,
             "Co-Simulation solver: 0 = Dormand-Prince 5(4) adaptive, 1 = RODAS4 stiff Rosenbrock, "
-            "2 = DOP853 Dormand-Prince 8(5,3), 3 = BDF variable order, stiff",
-            "Integer", {"start": str(int(s.solver)), "min": "0", "max": "3"})
+            "2 = DOP853 Dormand-Prince 8(5,3), 3 = BDF variable order, stiff, "
+            "4 = BDF while the inputs are held, DOP853 after a change",
+            "Integer", {"start": str(int(s.solver)), "min": "0", "max": "4"})
         var("_n_steps", lay.n_steps, {"causality": "local", "variability": "discrete"},
             "Co-Simulation solver: accepted internal steps so far", "Integer", {})
 

@@ -145,7 +145,7 @@ static const char *check_packed(const double *d, fmi2Type type)
         if (!isfinite(d[i])) return "it contains a non-finite number";
     if (!valid_mode(d[S_MODE], type)) return "the FMI state is not valid for this instance";
     if (d[S_SOLVER] != BG_ODE_DOPRI5 && d[S_SOLVER] != BG_ODE_RODAS4 && d[S_SOLVER] != BG_ODE_DOP853
-        && d[S_SOLVER] != BG_ODE_BDF)
+        && d[S_SOLVER] != BG_ODE_BDF && d[S_SOLVER] != BG_ODE_AUTO)
         return "the solver setting is not valid";
     if (!(d[S_RTOL] > 0.0) || !(d[S_ATOL] > 0.0) || d[S_MAX_STEP] < 0.0 || d[S_H] < 0.0)
         return "a solver tolerance or step size is out of range";
@@ -741,9 +741,9 @@ fmi2Status fmi2SetInteger(fmi2Component comp, const fmi2ValueReference vr[], siz
         else if (!(c->mode & (M_INSTANTIATED | M_INIT | M_EVENT | M_STEP_COMPLETE)))
             why = "is a tunable parameter: it cannot be changed in this state";
         else if (value[i] != BG_ODE_DOPRI5 && value[i] != BG_ODE_RODAS4 && value[i] != BG_ODE_DOP853
-                 && value[i] != BG_ODE_BDF)
-            why = "(_solver) must be 0 (Dormand-Prince 5(4)), 1 (RODAS4, stiff), 2 (DOP853, order 8) "
-                  "or 3 (BDF, stiff)";
+                 && value[i] != BG_ODE_BDF && value[i] != BG_ODE_AUTO)
+            why = "(_solver) must be 0 (Dormand-Prince 5(4)), 1 (RODAS4, stiff), 2 (DOP853, order 8), "
+                  "3 (BDF, stiff) or 4 (BDF, DOP853 after input changes)";
         if (why) {
             log_error(c, "fmi2SetInteger: value reference %u %s", (unsigned)vr[i], why);
             return fmi2Error;
@@ -1237,6 +1237,7 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint,
     long accepted_before = s->n_accepted;
     int rc = c->solver == BG_ODE_RODAS4 ? bg_ode_rodas4(s, ode_rhs, ode_jac, c, ts, t1, c->xs)
            : c->solver == BG_ODE_BDF ? bg_ode_bdf(s, ode_rhs, NULL, c, ts, t1, c->xs)
+           : c->solver == BG_ODE_AUTO ? bg_ode_auto(s, ode_rhs, c, ts, t1, c->xs)
            : c->solver == BG_ODE_DOP853 ? bg_ode_dop853(s, ode_rhs, c, ts, t1, c->xs)
                                         : bg_ode_dopri5(s, ode_rhs, c, ts, t1, c->xs);
     c->n_steps += s->n_accepted - accepted_before;
@@ -1245,6 +1246,7 @@ fmi2Status fmi2DoStep(fmi2Component comp, fmi2Real currentCommunicationPoint,
         log_error(c, "fmi2DoStep: %s solver failed at t=%.17g in the step from %.17g to %.17g: "
                   "%s%s%s", c->solver == BG_ODE_RODAS4 ? "RODAS4"
                   : c->solver == BG_ODE_BDF ? "BDF"
+                  : c->solver == BG_ODE_AUTO ? "BDF/DOP853"
                   : c->solver == BG_ODE_DOP853 ? "DOP853" : "Dormand-Prince 5(4)",
                   s->t_fail, t0, t1, bg_ode_strerror(rc), *detail ? ": " : "", detail);
         c->last_step_status = fmi2Error;

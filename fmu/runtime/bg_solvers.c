@@ -13,12 +13,15 @@
 #endif
 
 #define BG_ODE_DEFAULT_MAX_STEPS 500000L
+/* where bg_ode_auto puts BDF's workspace: after the other methods' */
+#define AUTO_BDF_OFFSET(m) (27 * (m) + 2 * (m) * (m) + 8)
 #define BG_ODE_MAX_SOFT_RETRIES 40
 
 size_t bg_ode_work_doubles(int n)
 {
     size_t m = (size_t)(n > 0 ? n : 1);
-    return 27 * m + 2 * m * m + 24;
+    /* DOP853's / RODAS4's region, then BDF's (bg_ode_auto keeps both) */
+    return AUTO_BDF_OFFSET(m) + 2 * m * m + 27 * m + 24;
 }
 
 const char *bg_ode_strerror(int code)
@@ -772,7 +775,8 @@ int bg_ode_rodas4(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
 #ifndef BDF_LU_DRIFT
 #define BDF_LU_DRIFT 0.3
 #endif
-#define BDF_TAG 20261215.0
+#define BDF_TAG 20261215.0    /* the BDF continuation and its Jacobian are valid */
+#define BDF_TAG_J 20261216.0  /* only the Jacobian (another method ran since) */
 #ifdef BDF_DEBUG
 long bdf_n_lu = 0;
 #endif
@@ -1002,7 +1006,8 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
     const double newton_tol = fmax(10.0 * DBL_EPSILON / s->rtol, 0.03);
     int rc;
 
-    const int mine = q[BQ_TAG] == BDF_TAG;
+    const int mine = q[BQ_TAG] == BDF_TAG || q[BQ_TAG] == BDF_TAG_J;
+    const int has_cont = q[BQ_TAG] == BDF_TAG;
     int jac_ok = mine && q[BQ_JAC] != 0.0;  /* J holds a Jacobian of this model (maybe stale) */
     int lu_ok = jac_ok && q[BQ_LU] != 0.0;
     double c_lu = q[BQ_CLU];
@@ -1012,7 +1017,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
     int nk = jac_ok ? (int)q[BQ_NK] : 0;  /* kinematic rows of J (bdf_kinematic) */
     int k, n_equal, raise_block = 0;
     double t, h;
-    if (mine && s->cont_valid && s->t_prev <= t0 && t0 <= s->t_a) {
+    if (has_cont && s->cont_valid && s->t_prev <= t0 && t0 <= s->t_a) {
         t = s->t_a;
         k = (int)q[BQ_ORDER];
         n_equal = (int)q[BQ_NEQUAL];
@@ -1021,7 +1026,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
             bdf_interp(n, k, (t1 - t) / h, D, x);
             return BG_ODE_OK;
         }
-    } else if (BDF_REANCHOR && mine && s->t_prev <= t0 && t0 <= s->t_a && bdf_reanchor(s, q, D, tmp, t0, x)) {
+    } else if (BDF_REANCHOR && has_cont && s->t_prev <= t0 && t0 <= s->t_a && bdf_reanchor(s, q, D, tmp, t0, x)) {
         /* the inputs (or the parameters) changed at t0, on the last step: the
          * kept polynomial is still the past of this solution (x is continuous),
          * so the steps go on at the same order from t0 (a jump of dx/dt shows
@@ -1256,4 +1261,34 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
             return BG_ODE_OK;
         }
     }
+}
+
+/* ----------------------------------------------------------------------
+ * BDF while the inputs are held, DOP853 in a call that follows a change
+ * ---------------------------------------------------------------------- */
+int bg_ode_auto(bg_ode *s, bg_ode_rhs f, void *ctx, double t0, double t1, double *x)
+{
+    const int n = s->n;
+    if (n <= 0 || !(t1 > t0)) return BG_ODE_OK;
+    const size_t off = AUTO_BDF_OFFSET((size_t)n);
+    double *q = s->work + off + 2 * (size_t)n * n + 19 * (size_t)n;  /* bg_ode_bdf's scalars */
+    const int first = s->n_accepted == 0 && s->n_rejected == 0;
+    if (!first && !s->cont_valid && !s->f0_valid) {
+        /* something changed at t0 (the inputs, most likely, at every step: a
+         * sampled controller): one-step DOP853 for this call; BDF's Jacobian
+         * is kept, its history is not */
+        if (q[BQ_TAG] == BDF_TAG) q[BQ_TAG] = BDF_TAG_J;
+        return bg_ode_dop853(s, f, ctx, t0, t1, x);
+    }
+    if (q[BQ_TAG] != BDF_TAG && s->cont_valid && !first) {
+        /* DOP853 ran the last call and nothing changed since: BDF from here
+         * (a fresh history at t0, the kept Jacobian) */
+        s->cont_valid = 0;
+        s->f0_valid = 0;
+    }
+    double *w = s->work;
+    s->work = w + off;
+    int rc = bg_ode_bdf(s, f, NULL, ctx, t0, t1, x);
+    s->work = w;
+    return rc;
 }

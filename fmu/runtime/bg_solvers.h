@@ -41,6 +41,7 @@
 #define BG_ODE_RODAS4 1
 #define BG_ODE_DOP853 2
 #define BG_ODE_BDF 3
+#define BG_ODE_AUTO 4
 
 /* Callbacks return 0 on success, BG_ODE_RHS_SOFT when the values are not
  * finite (the integrator rejects the step and retries with a smaller one;
@@ -114,6 +115,13 @@ int bg_ode_rodas4(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
  * t0 lies on the last step goes on with the kept history (in work). */
 int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
                double t0, double t1, double *x);
+
+/* BDF (bg_ode_bdf, forward-difference Jacobian) while nothing changes
+ * between calls, DOP853 for a call that starts after a change (cont_valid
+ * and f0_valid clear: new inputs at every communication point, a sampled
+ * controller), which a multistep method handles badly.  Keeps both
+ * workspaces (bg_ode_work_doubles is sized for it). */
+int bg_ode_auto(bg_ode *s, bg_ode_rhs f, void *ctx, double t0, double t1, double *x);
 
 /* Human-readable text of a BG_ODE_* code. */
 const char *bg_ode_strerror(int code);

@@ -302,6 +302,7 @@ SETTINGS = {
     "dop853-1e-6": ("CS DOP853, rtol 1e-6", {"_solver": 2, "_rtol": 1e-6}),
     "dopri5-1e-6": ("CS dopri5, rtol 1e-6", {"_solver": 0, "_rtol": 1e-6}),
     "bdf": ("CS BDF, default tol", {"_solver": 3}),
+    "auto": ("CS BDF/DOP853, default tol", {"_solver": 4}),
 }
 
 
