@@ -649,8 +649,10 @@ class _Emitter:
         The same sums of the same terms in the same order, so the same
         numbers: tangent k of inner variable i, ``_g<i>_<k>`` there, is
         ``G[base_i + q]`` here, where q is the position of tear k in an order
-        that makes each variable's dependence on the tears a run of positions
-        (tears sorted by how many inner variables depend on them).  Positions
+        that makes each variable's dependence on the tears a few runs of
+        positions (:func:`_tangent_order`: the tree of the Newton matrix's
+        pattern in depth-first order, tears sorted by how many inner variables
+        depend on them within a node).  Positions
         with the same terms are written by one loop.  ``G`` (``$bg-tangents``)
         follows ``V`` in ``work``.
         """
@@ -664,7 +666,7 @@ class _Emitter:
             for k in range(n):
                 if (m >> k) & 1:
                     count[k] += 1
-        order = sorted(range(n), key=lambda k: (-count[k], k))  # position -> tear
+        order = _tangent_order(list(b.res_masks), count)  # position -> tear
         pos = [0] * n
         for q, k in enumerate(order):
             pos[k] = q
@@ -864,6 +866,45 @@ const double bg_state_initial[] = {{{x0}}};
 
 _SIG = ("(double t, const double *BG__RESTRICT x, const double *BG__RESTRICT u, const double *BG__RESTRICT p, "
         "{extra}double *BG__RESTRICT work)")
+
+
+def _tangent_order(res_masks: list, count: list) -> list:
+    """Positions of a linear block's tears in its tangent arrays (position -> tear), for few runs.
+
+    Tears whose rows of the Newton matrix's pattern (with the diagonal) are
+    the same form one node; a node's parent is the node with the smallest row
+    that strictly contains its row.  On a mechanism the pattern is the tree's
+    (a row: the joint's ancestors and its subtree), the nodes are the serial
+    runs of joints, and this is the tree, which is walked depth first
+    (children by their first tear); within a node tears go by decreasing
+    ``count`` (how many inner variables depend on them), then by index.
+    Then a variable's dependence (a path to the root and a subtree) is a few
+    runs of positions, which :meth:`_Emitter._loop_tangents` writes as loops;
+    sorting all tears by ``count`` alone interleaves equal branches (the
+    56-DOF robot's two arms and eight fingers: 4.3 times as many runs).
+    Positions only place values: each tangent is the same sum of the same
+    terms in any order.  A dense pattern is one node: ``count`` order.
+    """
+    n = len(res_masks)
+    nodes: dict = {}
+    for k in range(n):
+        nodes.setdefault(res_masks[k] | (1 << k), []).append(k)
+    rows = list(nodes)
+    size = {r: bin(r).count("1") for r in rows}
+    kids: dict = {}
+    for r in rows:
+        up = None
+        for o in rows:
+            if o != r and o & r == r and (up is None or (size[o], min(nodes[o])) < (size[up], min(nodes[up]))):
+                up = o
+        kids.setdefault(up, []).append(r)
+    order: list = []
+    stack = sorted(kids.get(None, []), key=lambda r: min(nodes[r]), reverse=True)
+    while stack:
+        r = stack.pop()
+        order.extend(sorted(nodes[r], key=lambda k: (-count[k], k)))
+        stack.extend(sorted(kids.get(r, []), key=lambda o: min(nodes[o]), reverse=True))
+    return order
 
 
 def _macro_defines() -> str:
