@@ -520,8 +520,12 @@ class _Emitter:
             nm.names[tv] = "0.0"
         for i, r in enumerate(b.residuals):
             L.append(f"{ind}work[{ro + i}] = {nm.expr(r)};")
-        self._loop_tangents(b, ind, f"b{bid}", jo)
-        sparse = self._sparse_lu(b, ind, bid, jo, ro)
+        plan = self._sparse_plan(b)
+        # the sparse LU reads the pattern's entries only: the others are zeroed
+        # in its dense fallback, not on every call (the 56-DOF robot: 3,136
+        # doubles, 6.3 k instructions a call)
+        self._loop_tangents(b, ind, f"b{bid}", jo, zero=plan is None)
+        sparse = None if plan is None else self._sparse_lu(b, ind, bid, jo, ro, plan)
         if sparse is None:
             L.append(f"{ind}{{ int piv_[{n}]; int rc_ = bg_lu_solve({n}, work + {jo}, work + {ro}, piv_); "
                      f"if (rc_) BG__FAIL({bid}, rc_ == 2 ? {_NAN_MATRIX} : {_SINGULAR}); }}")
@@ -545,8 +549,25 @@ class _Emitter:
                 second[old] = nm.fresh(a.symbol)
                 self.define(second[old], _AGAIN.sub(again, text), ind)
 
-    def _sparse_lu(self, b: Block, ind: str, bid: int, jo: int, ro: int) -> tuple[list[str], str] | None:
-        """The LU of a flat linear block's Newton matrix over its static nonzeros (issue 9), or None.
+    def _sparse_plan(self, b: Block) -> tuple | None:
+        """The static elimination of :meth:`_sparse_lu` for block ``b``: (steps, flops, dense flops), or None."""
+        n = b.size
+        masks = list(b.res_masks)
+        if not SPARSE_LU or n < SPARSE_LU_MIN or n > SPARSE_LU_MAX:
+            return None
+        if not all((masks[i] >> i) & 1 for i in range(n)):
+            return None
+        got = blocksolve.elimination(masks)
+        if got is None:
+            return None
+        steps, flops = got
+        dense = sum(m * (2 * m + 3) + 2 * m + 1 for m in range(n))
+        if flops >= SPARSE_LU_GAIN * dense or any(p != k for p, k, _b, _r in steps):
+            return None
+        return steps, flops, dense
+
+    def _sparse_lu(self, b: Block, ind: str, bid: int, jo: int, ro: int, plan: tuple) -> tuple[list[str], str]:
+        """The LU of a flat linear block's Newton matrix over its static nonzeros (issue 9).
 
         Used when :data:`SPARSE_LU` is on, the block has at least
         :data:`SPARSE_LU_MIN` tears, every row holds its own column, and the
@@ -569,17 +590,7 @@ class _Emitter:
         """
         n = b.size
         masks = list(b.res_masks)
-        if not SPARSE_LU or n < SPARSE_LU_MIN or n > SPARSE_LU_MAX:
-            return None
-        if not all((masks[i] >> i) & 1 for i in range(n)):
-            return None
-        got = blocksolve.elimination(masks)
-        if got is None:
-            return None
-        steps, flops = got
-        dense = sum(m * (2 * m + 3) + 2 * m + 1 for m in range(n))
-        if flops >= SPARSE_LU_GAIN * dense or any(p != k for p, k, _b, _r in steps):
-            return None
+        steps, flops, dense = plan
         L = self.lines
         pre = f"b{bid}_s"
         count = [0]
@@ -639,11 +650,17 @@ class _Emitter:
             pending.append(f"fabs({x[k]}) < HUGE_VAL")
             fold()
         fold(last=True)
-        L.append(f"{ind}if ({flag[0]} == 0.0) {{ int piv_[{n}]; int rc_ = bg_lu_solve({n}, work + {jo}, "
+        # the entries outside the pattern were never written (zero=False in _loop_tangents)
+        words = -(-n // 64)
+        rows = ", ".join(f"{(masks[i] >> (64 * w)) & (2 ** 64 - 1)}ULL" for i in range(n) for w in range(words))
+        L.append(f"{ind}if ({flag[0]} == 0.0) {{ static const unsigned long long S_[{n * words}] = {{{rows}}}; "
+                 f"for (int i_ = 0; i_ < {n}; ++i_) for (int k_ = 0; k_ < {n}; ++k_) "
+                 f"if (!((S_[i_*{words} + k_/64] >> (k_ % 64)) & 1ULL)) work[{jo} + i_*{n} + k_] = 0.0; "
+                 f"int piv_[{n}]; int rc_ = bg_lu_solve({n}, work + {jo}, "
                  f"work + {ro}, piv_); if (rc_) BG__FAIL({bid}, rc_ == 2 ? {_NAN_MATRIX} : {_SINGULAR}); }}")
         return [x[k] for k in range(n)], flag[0]
 
-    def _loop_tangents(self, b: Block, ind: str, prefix: str, jo: int) -> None:
+    def _loop_tangents(self, b: Block, ind: str, prefix: str, jo: int, zero: bool = True) -> None:
         """The Newton matrix of a linear block into ``work[jo..]``: :func:`emit_tangents` with loops.
 
         The same sums of the same terms in the same order, so the same
@@ -654,7 +671,9 @@ class _Emitter:
         pattern in depth-first order, tears sorted by how many inner variables
         depend on them within a node).  Positions
         with the same terms are written by one loop.  ``G`` (``$bg-tangents``)
-        follows ``V`` in ``work``.
+        follows ``V`` in ``work``.  ``zero``: the whole matrix is zeroed first;
+        otherwise only the entries of its pattern (``res_masks``) are written,
+        those without terms as 0.0, and the rest is left as it was.
         """
         nm, L, n = self.nm, self.lines, b.size
         masks = b.masks
@@ -698,6 +717,33 @@ class _Emitter:
         for i in sorted(same):
             r = same[i]
             last[r] = max(last.get(r, r), last.get(i, i))
+        # a copy ``a = c*b`` by any other number c that one term ``d*a`` reads
+        # is not stored either: that term reads ``d*(c*G_b)``, the same
+        # products in the same order as ``d*G_a`` with ``G_a = c*G_b``, so the
+        # same bits (the 56-DOF robot: 683 copies by link inertias, 9.2 k of
+        # its 34 k tangent doubles); chains of them nest
+        readers: dict = {}
+        for parts in list(b.partials) + list(b.res_partials):
+            for x, _ in parts:
+                if x in local:
+                    readers[local[x]] = readers.get(local[x], 0) + 1
+        roots = set(same.values())
+        nest: dict = {}  # inner index -> (index whose doubles its reader reads, factor texts innermost first)
+        for i, (a, parts) in enumerate(zip(b.inner, b.partials)):
+            if i in same or i in roots or readers.get(i) != 1 or len(parts) != 1:
+                continue
+            x, c = parts[0]
+            if x not in local or not c.is_Number or c == 0 or masks[a.symbol] != masks[x] or not masks[x]:
+                continue
+            j = local[x]
+            if j in nest:
+                src, fs = nest[j][0], nest[j][1] + [nm.expr(c)]
+            elif j in same:  # G_j = s*G_r, s = +-2^k: c*(s*g) is (c*s)*g exactly
+                src, fs = same[j], [_c_double(float(c) * scale[j])]
+            else:
+                src, fs = j, [nm.expr(c)]
+            nest[i] = (src, fs)
+            last[src] = max(last.get(src, src), last.get(i, i))
         free: dict = {}  # size -> offsets
         expiring: dict = {}  # inner index j -> (offset, size) of tangents last read by j
         top = 0
@@ -745,7 +791,16 @@ class _Emitter:
             parts = []
             for j in sig:
                 x, d = pn[j]
-                parts.append(d if x in tear_k else f"{d}*G[{base[local[x]]} + {q}]")
+                if x in tear_k:
+                    parts.append(d)
+                elif local[x] in nest:
+                    src, fs = nest[local[x]]
+                    text = f"G[{base[src]} + {q}]"
+                    for f in fs:
+                        text = f"(({f})*{text})"
+                    parts.append(f"{d}*{text}")
+                else:
+                    parts.append(f"{d}*G[{base[local[x]]} + {q}]")
             return " + ".join(parts) if parts else "0.0"
 
         def write(lhs, pn, segs) -> None:
@@ -762,6 +817,8 @@ class _Emitter:
                 if same[i] in base:
                     base[i] = base[same[i]]
                 continue
+            if i in nest:
+                continue
             pn = partials(parts)
             qs = positions(masks[a.symbol])
             if not qs:
@@ -775,11 +832,13 @@ class _Emitter:
             write(lambda q, o=base[i]: f"G[{o} + {q}]", pn, segments(pn, qs))
             expiring.setdefault(last.get(i, i), []).append((off, size))
         self.tangents = max(self.tangents, top)
-        L.append(f"{ind}for (int i_ = 0; i_ < {n * n}; ++i_) work[{jo} + i_] = 0.0;")
+        if zero:
+            L.append(f"{ind}for (int i_ = 0; i_ < {n * n}; ++i_) work[{jo} + i_] = 0.0;")
         table = "{" + ", ".join(str(k) for k in order) + "}"
         for r, (parts, mask) in enumerate(zip(b.res_partials, b.res_masks)):
             pn = partials(parts)
-            segs = [sg for sg in segments(pn, positions(mask)) if sg[2]]
+            # zero=False: every entry of the pattern is written, those without terms as 0.0
+            segs = [sg for sg in segments(pn, positions(mask)) if sg[2] or not zero]
             for s0, s1, sig in segs:
                 if s1 - s0 == 1:
                     L.append(f"{ind}work[{jo + r * n + order[s0]}] = {terms(pn, sig, str(s0))};")
