@@ -10,8 +10,9 @@ plumbing, none of which may change a number:
   that its chunk only defines is defined as ``V[k] = ...`` (``c._plumb``);
 * a one-line copy ``const double a = b;`` of a ``const`` local is dropped and
   its readers read b (``c._drop_copies``);
-* a sin/cos of the call's inputs that several chunks compute is computed once
-  into ``work`` (``c._shared_trig``).
+* a sin/cos of the call's inputs that a function writes more than once is
+  computed once, into a local ahead of everything (``c._hoist_trig``); one
+  that several chunks still compute, once into ``work`` (``c._shared_trig``).
 
 The reference for the counts is the old scheme, rebuilt from the same code
 with the greedy cut (``CUT_SLACK = 1``: a chunk ends only when the next item
@@ -68,6 +69,7 @@ def source(monkeypatch, chunk: int, old: bool = False) -> str:
             m.setattr(cmod, "_plumb", lambda items, loads, stores, slots: (items, set()), raising=False)
             m.setattr(cmod, "_shared_trig", lambda chunks, base: (chunks, []), raising=False)
             m.setattr(cmod, "_drop_copies", lambda items: items, raising=False)
+            m.setattr(cmod, "_hoist_trig", lambda lines: lines, raising=False)
         return generate_c(chain3(), jacobian=False)
 
 
@@ -87,20 +89,49 @@ def test_fewer_v_lines_than_the_old_plumbing(monkeypatch):
     assert written == read
 
 
-def test_each_shared_trig_value_is_computed_once(monkeypatch):
+def _functions(src: str) -> dict:
+    """The text of each contract function of a generated source, its chunk functions included."""
+    out: dict = {}
+    for f in re.split(r"\n(?=(?:BG__HIDDEN )?int bg_)", src):
+        m = re.match(r"(?:BG__HIDDEN )?int bg__?([a-z]+?)(?:_\d+)?\(", f)
+        if m and "{" in f:
+            out[m.group(1)] = out.get(m.group(1), "") + f
+    return out
+
+
+def test_each_trig_value_is_computed_once(monkeypatch):
+    """A sin/cos of the inputs is called once per function: first the hoisted locals, then the chunks."""
     monkeypatch.setenv("BONDGRAPH_C_TEMPLATE", "0")  # loops over copies (forced on) keep the angles inside their loop
-    old = source(monkeypatch, 25, old=True)
-    new = source(monkeypatch, 25)
-    fills = re.findall(r"^    (work\[\d+\]) = ((?:sin|cos)\(.*\));$", new, re.M)
-    assert fills, "the chain's angles are needed in several chunks"
-    calls = re.compile(r"\b(?:sin|cos)\([^()]*\)")
-    for slot, call in fills:
-        # the call text appears once (its fill) in the new source, in several chunks of the old one
-        assert new.count(call) == 1, call
-        chunks_old = [f for f in old.split("\nBG__HIDDEN int bg__derivatives_")[1:] if call in f]
-        assert len(chunks_old) > 1, call
-        assert slot in new.replace(f"{slot} = {call}", "")
-    assert len(calls.findall(new)) < len(calls.findall(old))
+    old = _functions(source(monkeypatch, 25, old=True))
+    new = _functions(source(monkeypatch, 25))
+    assert cmod._TRIG.findall(old["derivatives"])
+    for name in old:
+        calls_old = cmod._TRIG.findall(old[name])
+        calls_new = cmod._TRIG.findall(new[name])
+        if not calls_old:
+            continue
+        assert len(calls_new) == len(set(calls_new)), name  # each call text once
+        assert set(calls_new) == set(calls_old), name  # the same values, none lost
+        assert len(calls_old) > len(set(calls_old)), name  # the old code repeats them
+        for call in set(calls_new):
+            assert re.search(r"const double b0_tr\d+ = " + re.escape(call) + ";", new[name]) \
+                or new[name].count(call) == 1
+
+
+def test_hoisted_trig_gives_the_same_bits(monkeypatch):
+    system = chain3()
+    monkeypatch.setenv("BONDGRAPH_C_TEMPLATE", "0")  # the chain's loops over copies already call each once
+    monkeypatch.setattr(cmod, "_shared_trig", lambda chunks, base: (chunks, []))  # repeats stay in place
+    monkeypatch.setenv("BONDGRAPH_C_CHUNK", "25")
+    hoisted = compile_c_model(system)
+    with monkeypatch.context() as m:
+        m.setattr(cmod, "_hoist_trig", lambda lines: lines)
+        plain = compile_c_model(system)
+    trig = re.compile(r"\b(?:sin|cos)\(")
+    assert len(trig.findall(hoisted.source)) < len(trig.findall(plain.source))
+    for t, x, u, p in random_points(system, n=5, seed=4):
+        np.testing.assert_array_equal(hoisted.derivatives(t, x, u, p), plain.derivatives(t, x, u, p))
+        np.testing.assert_array_equal(hoisted.outputs(t, x, u, p), plain.outputs(t, x, u, p))
 
 
 def test_dropped_copies_read_their_source():

@@ -123,7 +123,8 @@ os.environ["BONDGRAPH_C_CHUNK"] = "25"
 text = generate_c(compile_model(build_chain(3)), jacobian=False)
 del os.environ["BONDGRAPH_C_CHUNK"]
 assert text.count("int bg__derivatives_") > 2, "chain3 is not split into chunks"
-assert re.search(r"^    work\[\d+\] = (?:sin|cos)\(", text, re.M), "chain3 has no shared sin/cos"
+assert re.search(r"^    (?:work|G|V)\[\d+\] = (?:sin|cos)\(|^    const double b0_tr\d+ = ", text, re.M), \
+    "chain3 has no shared sin/cos"  # hoisted (c._hoist_trig), maybe moved to memory, or in work (c._shared_trig)
 out["chain3_chunked"] = [hashlib.sha256(text.encode()).hexdigest()]
 print(json.dumps(out))
 '''

@@ -1038,7 +1038,9 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
         else:
             em.step(st)
     _check_flushed(em, name)
-    em.lines, n_tw, _ = template.rewrite(em.lines) if template.enabled(len(em.lines)) else (em.lines, 0, None)
+    looped = template.enabled(len(em.lines))  # by the program's own items
+    em.lines = _hoist_trig(em.lines)
+    em.lines, n_tw, _ = template.rewrite(em.lines) if looped else (em.lines, 0, None)
     sig = _SIG.format(extra="".join(f"double *BG__RESTRICT {o}, " for o in outs))
     prologue = "    (void)t; (void)x; (void)u; (void)p; (void)work;"
     if not chunked:
@@ -1113,6 +1115,32 @@ def _drop_copies(items: list[str]) -> list[str]:
 
 #: a sine or cosine of the inputs of a call (x, u, p, t and numbers, no brackets inside)
 _TRIG = re.compile(r"\b(?:sin|cos)\((?:[xup]\[\d+\]|\bt\b|[0-9.eE]+|[ +\-*/])+\)")
+
+
+def _hoist_trig(lines: list[str]) -> list[str]:
+    """Each sin/cos of the call's inputs that the function writes more than once, as one local first.
+
+    The same call on the same double gives the same bits, so the values do
+    not change; the calls do (the 56-DOF robot's RHS: 370 sincos a call,
+    each angle and each link's alpha in three or four products, before this).
+    The locals ``b0_tr<k>`` (no block is number 0) go first, ahead of the
+    template rewrite and the chunk split, which treat them as any local.
+    """
+    count: dict = {}
+    for it in lines:
+        if "sin(" in it or "cos(" in it:
+            for call in _TRIG.findall(it):
+                count[call] = count.get(call, 0) + 1
+    shared = [c for c, k in count.items() if k > 1]  # first appearance: no hash order
+    if not shared:
+        return lines
+    name = {c: f"b0_tr{k + 1}" for k, c in enumerate(shared)}
+
+    def sub(m):
+        return name.get(m.group(0), m.group(0))
+
+    return [f"    const double {name[c]} = {c};" for c in shared] + \
+        [_TRIG.sub(sub, it) if ("sin(" in it or "cos(" in it) else it for it in lines]
 
 
 def _shared_trig(chunks: list, base: int) -> tuple[list, list[str]]:
