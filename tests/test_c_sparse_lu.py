@@ -16,8 +16,9 @@ References and tolerances:
   at random states (only rounding differs);
 * the same C without the sparse LU (``c.SPARSE_LU = False``): 1e-12;
 * the fallback, forced by ``c.SPARSE_LU_FORCE_FALLBACK`` (every pivot check
-  fails at run time): 1e-12 against the dense NumPy solve, and bitwise equal
-  to the dense C (the same ``bg_lu_solve`` on the same matrix);
+  fails at run time) or by ``c.SPARSE_LU_MULTIPLIER = 0`` (every multiplier
+  check): 1e-12 against the dense NumPy solve, and bitwise equal to the dense
+  C (the same ``bg_lu_solve`` on the same matrix);
 * the Lagrange reference (``bondgraph.reference``): accelerations through the
   sparse-LU C, 1e-9 relative (as in test_block_solve.py).
 """
@@ -113,6 +114,18 @@ def test_forced_fallback_gives_the_dense_answer(monkeypatch):
     assert worst(system, fallback, ref, 4) < TOL
     for t, x, u, p in states(system, 9, n=6):   # the same bg_lu_solve on the same matrix
         np.testing.assert_array_equal(fallback.derivatives(t, x, u, p), dense.derivatives(t, x, u, p))
+
+
+def test_a_large_multiplier_takes_the_dense_fallback(monkeypatch):
+    """With the bound at 0, every nonzero multiplier fails its check: the same answer as the dense C."""
+    _table, system = tree_system(7, 3)
+    monkeypatch.setattr(cgen, "SPARSE_LU_MULTIPLIER", 0.0)
+    guarded = chunked_c(system, monkeypatch)
+    assert MARK in guarded.source and ") <= 0.0" in guarded.source
+    monkeypatch.setattr(cgen, "SPARSE_LU", False)
+    dense = chunked_c(system, monkeypatch)
+    for t, x, u, p in states(system, 11, n=6):   # the same bg_lu_solve on the same matrix
+        np.testing.assert_array_equal(guarded.derivatives(t, x, u, p), dense.derivatives(t, x, u, p))
 
 
 def test_a_dense_chain_keeps_the_dense_solve(monkeypatch):

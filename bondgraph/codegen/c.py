@@ -111,6 +111,10 @@ SPARSE_LU_MIN = 4
 SPARSE_LU_MAX = 600
 #: a pivot below this times the largest diagonal magnitude takes the dense fallback
 SPARSE_LU_PIVOT = 1e-10
+#: a multiplier above this in magnitude takes the dense fallback too (element growth:
+#: diagonal pivots are not chosen by size; the 56-DOF robot's largest is about 60 at
+#: random states in [-1.5, 1.5], its smallest pivot 3e-9 of the largest diagonal entry)
+SPARSE_LU_MULTIPLIER = 1e8
 #: tests: every pivot check fails at run time (the dense fallback is always taken)
 SPARSE_LU_FORCE_FALLBACK = False
 #: Functions whose program is estimated above CHUNK_STEPS statements are split
@@ -581,7 +585,8 @@ class _Emitter:
         not changed; the elimination is written as ``const double`` locals
         ``b<id>_s<kind><n>`` (a chunk boundary may fall anywhere in it).  Each
         pivot must be finite and at least :data:`SPARSE_LU_PIVOT` times the
-        largest diagonal magnitude, and each solution entry finite, or the
+        largest diagonal magnitude, each multiplier at most
+        :data:`SPARSE_LU_MULTIPLIER` in magnitude, and each solution entry finite, or the
         same matrix is solved by the dense ``bg_lu_solve`` (partial pivoting)
         instead, so that no block the dense solve accepts is refused.  Returns
         the solution's names by tear (the tears are minus those) and the name
@@ -602,7 +607,7 @@ class _Emitter:
             return name
 
         L.append(f"{ind}/* block {bid}: static sparse LU, diagonal pivots ({flops} flops, dense {dense}); "
-                 f"dense LU when a pivot is tiny or a value not finite */")
+                 f"dense LU when a pivot is tiny, a multiplier large or a value not finite */")
         cur = {(i, k): f"work[{jo + i * n + k}]" for i in range(n) for k in range(n) if (masks[i] >> k) & 1}
         rhs = {i: f"work[{ro + i}]" for i in range(n)}
         diag = [cur[(i, i)] for i in range(n)]
@@ -635,6 +640,7 @@ class _Emitter:
                 if a_ik is None:
                     continue
                 lik = new("l", f"{a_ik}*{inv[k]}")
+                pending.append(f"fabs({lik}) <= {SPARSE_LU_MULTIPLIER!r}")
                 for j in right:
                     a_kj = cur.get((p, j))
                     if a_kj is None:
