@@ -723,11 +723,12 @@ class _Emitter:
         for i in sorted(same):
             r = same[i]
             last[r] = max(last.get(r, r), last.get(i, i))
-        # a copy ``a = c*b`` by any other number c that one term ``d*a`` reads
-        # is not stored either: that term reads ``d*(c*G_b)``, the same
-        # products in the same order as ``d*G_a`` with ``G_a = c*G_b``, so the
-        # same bits (the 56-DOF robot: 683 copies by link inertias, 9.2 k of
-        # its 34 k tangent doubles); chains of them nest
+        # a copy ``a = c*b`` by any other factor c (a number or a value) that
+        # one term ``d*a`` reads is not stored either: that term reads
+        # ``d*(c*G_b)``, the same products in the same order as ``d*G_a`` with
+        # ``G_a = c*G_b``, so the same bits (the 56-DOF robot: 683 copies by
+        # link inertias and 196 by values, 11.3 k of its 34 k tangent
+        # doubles); chains of them nest
         readers: dict = {}
         for parts in list(b.partials) + list(b.res_partials):
             for x, _ in parts:
@@ -739,15 +740,22 @@ class _Emitter:
             if i in same or i in roots or readers.get(i) != 1 or len(parts) != 1:
                 continue
             x, c = parts[0]
-            if x not in local or not c.is_Number or c == 0 or masks[a.symbol] != masks[x] or not masks[x]:
+            if x not in local or c == 0 or masks[a.symbol] != masks[x] or not masks[x]:
                 continue
             j = local[x]
+            if c.is_Number:
+                text = nm.expr(c)
+            else:  # a factor computed at run time, once, as for a stored copy
+                pd[0] += 1
+                text = f"{prefix}pd{pd[0]}"
+                self.define(text, nm.expr(c), ind)
             if j in nest:
-                src, fs = nest[j][0], nest[j][1] + [nm.expr(c)]
+                src, fs = nest[j][0], nest[j][1] + [text]
             elif j in same:  # G_j = s*G_r, s = +-2^k: c*(s*g) is (c*s)*g exactly
-                src, fs = same[j], [_c_double(float(c) * scale[j])]
+                src = same[j]
+                fs = [_c_double(float(c) * scale[j]) if c.is_Number else f"{_c_double(scale[j])}*{text}"]
             else:
-                src, fs = j, [nm.expr(c)]
+                src, fs = j, [text]
             nest[i] = (src, fs)
             last[src] = max(last.get(src, src), last.get(i, i))
         free: dict = {}  # size -> offsets
