@@ -126,6 +126,8 @@ def test_same_bits_as_unsplit_and_numpy_and_nothing_unwritten_is_read(name, monk
     split = compile_c_model(system)
     monkeypatch.delenv("BONDGRAPH_C_CHUNK")
     assert "G[" in split.source and "G[" not in plain.source
+    if name == "chain":
+        assert "*((" in split.source  # copies by a factor nested into their one reader (c._loop_tangents)
     split._wb[:] = np.nan  # noqa: SLF001: no value may come from a double nobody wrote
     py = generate_python(system)
     for t, x, u, p in random_points(system, n=4, seed=7):
@@ -135,3 +137,37 @@ def test_same_bits_as_unsplit_and_numpy_and_nothing_unwritten_is_read(name, monk
         np.testing.assert_array_equal(split.outputs(t, x, u, p), plain.outputs(t, x, u, p))
         ref = py.derivatives(t, x, u, p)
         assert np.max(np.abs(d - ref)) <= 1e-12 * max(1.0, np.max(np.abs(ref)))
+
+
+def test_tangent_order_walks_the_tree_of_the_pattern():
+    """``c._tangent_order`` on the pattern of a tree (a row: the joint's ancestors and its
+    subtree) is a depth-first order, each serial run of joints together; on a dense
+    pattern it is the order by count.  Reference: the tree itself."""
+    from bondgraph.codegen.c import _tangent_order
+
+    # root run 0-1, then two branches 2-3 and 4-5, and a leaf 6 under 3
+    parent = {0: None, 1: 0, 2: 1, 3: 2, 4: 1, 5: 4, 6: 3}
+    anc = {k: set() for k in parent}
+    for k in parent:
+        j = parent[k]
+        while j is not None:
+            anc[k].add(j)
+            j = parent[j]
+    sub = {k: {j for j in parent if k in anc[j]} for k in parent}
+    # tears numbered so that the branches interleave (as the robot's arms did)
+    name = {0: 5, 1: 6, 2: 0, 3: 2, 4: 1, 5: 3, 6: 4}
+    masks = [0] * 7
+    for k in parent:
+        for j in anc[k] | sub[k]:
+            masks[name[k]] |= 1 << name[j]
+    count = [10, 10, 8, 8, 6, 20, 20]  # equal counts within a branch pair: ties by index
+    order = _tangent_order(masks, count)
+    assert sorted(order) == list(range(7))
+    pos = {t: q for q, t in enumerate(order)}
+    for k in parent:  # every subtree is a run of positions just after its root joint
+        got = sorted(pos[name[j]] for j in sub[k] | {k})
+        assert got == list(range(got[0], got[0] + len(got))), (k, order)
+        if parent[k] is not None:
+            assert pos[name[parent[k]]] < pos[name[k]]
+    dense = [(2 ** 7 - 1) & ~(1 << k) for k in range(7)]
+    assert _tangent_order(dense, count) == sorted(range(7), key=lambda k: (-count[k], k))

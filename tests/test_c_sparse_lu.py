@@ -95,6 +95,7 @@ def test_sparse_lu_matches_the_dense_solve_on_random_trees(monkeypatch, n, seed)
     ref = generate_python(system)
     sparse = chunked_c(system, monkeypatch)
     assert MARK in sparse.source
+    sparse._wb[:] = np.nan  # noqa: SLF001: the entries outside the pattern are never written, nor read
     monkeypatch.setattr(cgen, "SPARSE_LU", False)
     dense = chunked_c(system, monkeypatch)
     assert MARK not in dense.source
@@ -108,6 +109,7 @@ def test_forced_fallback_gives_the_dense_answer(monkeypatch):
     monkeypatch.setattr(cgen, "SPARSE_LU_FORCE_FALLBACK", True)
     fallback = chunked_c(system, monkeypatch)
     assert MARK in fallback.source
+    fallback._wb[:] = np.nan  # noqa: SLF001: the fallback zeroes the entries outside the pattern itself
     monkeypatch.setattr(cgen, "SPARSE_LU_FORCE_FALLBACK", False)
     monkeypatch.setattr(cgen, "SPARSE_LU", False)
     dense = chunked_c(system, monkeypatch)
@@ -122,6 +124,7 @@ def test_a_large_multiplier_takes_the_dense_fallback(monkeypatch):
     monkeypatch.setattr(cgen, "SPARSE_LU_MULTIPLIER", 0.0)
     guarded = chunked_c(system, monkeypatch)
     assert MARK in guarded.source and ") <= 0.0" in guarded.source
+    guarded._wb[:] = np.nan  # noqa: SLF001
     monkeypatch.setattr(cgen, "SPARSE_LU", False)
     dense = chunked_c(system, monkeypatch)
     for t, x, u, p in states(system, 11, n=6):   # the same bg_lu_solve on the same matrix
