@@ -45,7 +45,9 @@ crossing local that a chunk reads once is read as ``V[k]`` in place, and one
 that its chunk only defines is defined as ``V[k] = ...`` (:func:`_plumb`); a
 sin/cos of the call's inputs that several chunks need is computed once into
 ``work`` by the contract function before its first chunk
-(:func:`_shared_trig`).  Before splitting, a one-line copy ``const double a = b;`` of a
+(:func:`_shared_trig`); before that, every function computes each sin/cos of
+the inputs that it writes more than once into one local ahead of its code
+(:func:`_hoist_trig`, also unsplit).  Before splitting, a one-line copy ``const double a = b;`` of a
 ``const`` local is dropped and its readers read b (:func:`_drop_copies`).
 On the chain N = 64 these took the file from 72.7 k to 54.8 k lines (19.1 k
 to 3.5 k ``V`` load and store lines; docs/benchmarks.md, "Chunk plumbing").
@@ -55,8 +57,14 @@ block's inner variable that only copies a named value takes that value's C
 name, and in a flat block's tangent code a copy ``a = c*b`` with c = +-2^k
 reads b's tangents, c folded into its readers' factors, instead of writing
 them (b's doubles stay live until the last reader of a; exact, since scaling
-by a power of two commutes with rounding).  On ``robots/assistant.bg`` (dense
-56-tear block) the file went from 108.5 k to 41.6 k lines.
+by a power of two commutes with rounding); a copy by any other factor that
+one term reads is nested into that term, ``d*((c)*G_b)``, the same products
+in the same order.  On ``robots/assistant.bg`` (dense
+56-tear block) the file went from 108.5 k to 41.6 k lines.  Tangent positions
+follow the tree of the block's pattern depth first (:func:`_tangent_order`),
+so that a variable's dependence on the tears is a few runs of positions
+(the assistant: 35.4 k -> 17.1 k lines, with the nesting and the hoisted
+sin/cos; docs/benchmarks.md, "56 DOF RHS, third session").
 """
 from __future__ import annotations
 
