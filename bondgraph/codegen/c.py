@@ -45,7 +45,9 @@ crossing local that a chunk reads once is read as ``V[k]`` in place, and one
 that its chunk only defines is defined as ``V[k] = ...`` (:func:`_plumb`); a
 sin/cos of the call's inputs that several chunks need is computed once into
 ``work`` by the contract function before its first chunk
-(:func:`_shared_trig`).  Before splitting, a one-line copy ``const double a = b;`` of a
+(:func:`_shared_trig`); before that, every function computes each sin/cos of
+the inputs that it writes more than once into one local ahead of its code
+(:func:`_hoist_trig`, also unsplit).  Before splitting, a one-line copy ``const double a = b;`` of a
 ``const`` local is dropped and its readers read b (:func:`_drop_copies`).
 On the chain N = 64 these took the file from 72.7 k to 54.8 k lines (19.1 k
 to 3.5 k ``V`` load and store lines; docs/benchmarks.md, "Chunk plumbing").
@@ -55,8 +57,14 @@ block's inner variable that only copies a named value takes that value's C
 name, and in a flat block's tangent code a copy ``a = c*b`` with c = +-2^k
 reads b's tangents, c folded into its readers' factors, instead of writing
 them (b's doubles stay live until the last reader of a; exact, since scaling
-by a power of two commutes with rounding).  On ``robots/assistant.bg`` (dense
-56-tear block) the file went from 108.5 k to 41.6 k lines.
+by a power of two commutes with rounding); a copy by any other factor that
+one term reads is nested into that term, ``d*((c)*G_b)``, the same products
+in the same order.  On ``robots/assistant.bg`` (dense
+56-tear block) the file went from 108.5 k to 41.6 k lines.  Tangent positions
+follow the tree of the block's pattern depth first (:func:`_tangent_order`),
+so that a variable's dependence on the tears is a few runs of positions
+(the assistant: 35.4 k -> 17.1 k lines, with the nesting and the hoisted
+sin/cos; docs/benchmarks.md, "56 DOF RHS, third session").
 """
 from __future__ import annotations
 
@@ -111,6 +119,10 @@ SPARSE_LU_MIN = 4
 SPARSE_LU_MAX = 600
 #: a pivot below this times the largest diagonal magnitude takes the dense fallback
 SPARSE_LU_PIVOT = 1e-10
+#: a multiplier above this in magnitude takes the dense fallback too (element growth:
+#: diagonal pivots are not chosen by size; the 56-DOF robot's largest is about 60 at
+#: random states in [-1.5, 1.5], its smallest pivot 3e-9 of the largest diagonal entry)
+SPARSE_LU_MULTIPLIER = 1e8
 #: tests: every pivot check fails at run time (the dense fallback is always taken)
 SPARSE_LU_FORCE_FALLBACK = False
 #: Functions whose program is estimated above CHUNK_STEPS statements are split
@@ -520,8 +532,12 @@ class _Emitter:
             nm.names[tv] = "0.0"
         for i, r in enumerate(b.residuals):
             L.append(f"{ind}work[{ro + i}] = {nm.expr(r)};")
-        self._loop_tangents(b, ind, f"b{bid}", jo)
-        sparse = self._sparse_lu(b, ind, bid, jo, ro)
+        plan = self._sparse_plan(b)
+        # the sparse LU reads the pattern's entries only: the others are zeroed
+        # in its dense fallback, not on every call (the 56-DOF robot: 3,136
+        # doubles, 6.3 k instructions a call)
+        self._loop_tangents(b, ind, f"b{bid}", jo, zero=plan is None)
+        sparse = None if plan is None else self._sparse_lu(b, ind, bid, jo, ro, plan)
         if sparse is None:
             L.append(f"{ind}{{ int piv_[{n}]; int rc_ = bg_lu_solve({n}, work + {jo}, work + {ro}, piv_); "
                      f"if (rc_) BG__FAIL({bid}, rc_ == 2 ? {_NAN_MATRIX} : {_SINGULAR}); }}")
@@ -545,28 +561,8 @@ class _Emitter:
                 second[old] = nm.fresh(a.symbol)
                 self.define(second[old], _AGAIN.sub(again, text), ind)
 
-    def _sparse_lu(self, b: Block, ind: str, bid: int, jo: int, ro: int) -> tuple[list[str], str] | None:
-        """The LU of a flat linear block's Newton matrix over its static nonzeros (issue 9), or None.
-
-        Used when :data:`SPARSE_LU` is on, the block has at least
-        :data:`SPARSE_LU_MIN` tears, every row holds its own column, and the
-        static order of :func:`blocksolve.elimination` (least fill, diagonal
-        pivots) costs below :data:`SPARSE_LU_GAIN` of the dense LU's flops.  A
-        mechanism's block over the joint accelerations is the joint-space
-        inertia matrix up to sign, symmetric positive definite with the tree's
-        pattern: leaves first there is no fill-in and no diagonal pivot
-        vanishes (the 56-DOF robot: 14.8 k flops against 122 k).  The matrix
-        ``work[jo..]`` (row-major) and the residuals ``work[ro..]`` are read,
-        not changed; the elimination is written as ``const double`` locals
-        ``b<id>_s<kind><n>`` (a chunk boundary may fall anywhere in it).  Each
-        pivot must be finite and at least :data:`SPARSE_LU_PIVOT` times the
-        largest diagonal magnitude, and each solution entry finite, or the
-        same matrix is solved by the dense ``bg_lu_solve`` (partial pivoting)
-        instead, so that no block the dense solve accepts is refused.  Returns
-        the solution's names by tear (the tears are minus those) and the name
-        of the flag (nonzero: the sparse solution holds; zero: take
-        ``work[ro..]``).
-        """
+    def _sparse_plan(self, b: Block) -> tuple | None:
+        """The static elimination of :meth:`_sparse_lu` for block ``b``: (steps, flops, dense flops), or None."""
         n = b.size
         masks = list(b.res_masks)
         if not SPARSE_LU or n < SPARSE_LU_MIN or n > SPARSE_LU_MAX:
@@ -580,6 +576,34 @@ class _Emitter:
         dense = sum(m * (2 * m + 3) + 2 * m + 1 for m in range(n))
         if flops >= SPARSE_LU_GAIN * dense or any(p != k for p, k, _b, _r in steps):
             return None
+        return steps, flops, dense
+
+    def _sparse_lu(self, b: Block, ind: str, bid: int, jo: int, ro: int, plan: tuple) -> tuple[list[str], str]:
+        """The LU of a flat linear block's Newton matrix over its static nonzeros (issue 9).
+
+        Used when :data:`SPARSE_LU` is on, the block has at least
+        :data:`SPARSE_LU_MIN` tears, every row holds its own column, and the
+        static order of :func:`blocksolve.elimination` (least fill, diagonal
+        pivots) costs below :data:`SPARSE_LU_GAIN` of the dense LU's flops.  A
+        mechanism's block over the joint accelerations is the joint-space
+        inertia matrix up to sign, symmetric positive definite with the tree's
+        pattern: leaves first there is no fill-in and no diagonal pivot
+        vanishes (the 56-DOF robot: 14.8 k flops against 122 k).  The matrix
+        ``work[jo..]`` (row-major) and the residuals ``work[ro..]`` are read,
+        not changed; the elimination is written as ``const double`` locals
+        ``b<id>_s<kind><n>`` (a chunk boundary may fall anywhere in it).  Each
+        pivot must be finite and at least :data:`SPARSE_LU_PIVOT` times the
+        largest diagonal magnitude, each multiplier at most
+        :data:`SPARSE_LU_MULTIPLIER` in magnitude, and each solution entry finite, or the
+        same matrix is solved by the dense ``bg_lu_solve`` (partial pivoting)
+        instead, so that no block the dense solve accepts is refused.  Returns
+        the solution's names by tear (the tears are minus those) and the name
+        of the flag (nonzero: the sparse solution holds; zero: take
+        ``work[ro..]``).
+        """
+        n = b.size
+        masks = list(b.res_masks)
+        steps, flops, dense = plan
         L = self.lines
         pre = f"b{bid}_s"
         count = [0]
@@ -591,7 +615,7 @@ class _Emitter:
             return name
 
         L.append(f"{ind}/* block {bid}: static sparse LU, diagonal pivots ({flops} flops, dense {dense}); "
-                 f"dense LU when a pivot is tiny or a value not finite */")
+                 f"dense LU when a pivot is tiny, a multiplier large or a value not finite */")
         cur = {(i, k): f"work[{jo + i * n + k}]" for i in range(n) for k in range(n) if (masks[i] >> k) & 1}
         rhs = {i: f"work[{ro + i}]" for i in range(n)}
         diag = [cur[(i, i)] for i in range(n)]
@@ -624,6 +648,7 @@ class _Emitter:
                 if a_ik is None:
                     continue
                 lik = new("l", f"{a_ik}*{inv[k]}")
+                pending.append(f"fabs({lik}) <= {SPARSE_LU_MULTIPLIER!r}")
                 for j in right:
                     a_kj = cur.get((p, j))
                     if a_kj is None:
@@ -639,20 +664,30 @@ class _Emitter:
             pending.append(f"fabs({x[k]}) < HUGE_VAL")
             fold()
         fold(last=True)
-        L.append(f"{ind}if ({flag[0]} == 0.0) {{ int piv_[{n}]; int rc_ = bg_lu_solve({n}, work + {jo}, "
+        # the entries outside the pattern were never written (zero=False in _loop_tangents)
+        words = -(-n // 64)
+        rows = ", ".join(f"{(masks[i] >> (64 * w)) & (2 ** 64 - 1)}ULL" for i in range(n) for w in range(words))
+        L.append(f"{ind}if ({flag[0]} == 0.0) {{ static const unsigned long long S_[{n * words}] = {{{rows}}}; "
+                 f"for (int i_ = 0; i_ < {n}; ++i_) for (int k_ = 0; k_ < {n}; ++k_) "
+                 f"if (!((S_[i_*{words} + k_/64] >> (k_ % 64)) & 1ULL)) work[{jo} + i_*{n} + k_] = 0.0; "
+                 f"int piv_[{n}]; int rc_ = bg_lu_solve({n}, work + {jo}, "
                  f"work + {ro}, piv_); if (rc_) BG__FAIL({bid}, rc_ == 2 ? {_NAN_MATRIX} : {_SINGULAR}); }}")
         return [x[k] for k in range(n)], flag[0]
 
-    def _loop_tangents(self, b: Block, ind: str, prefix: str, jo: int) -> None:
+    def _loop_tangents(self, b: Block, ind: str, prefix: str, jo: int, zero: bool = True) -> None:
         """The Newton matrix of a linear block into ``work[jo..]``: :func:`emit_tangents` with loops.
 
         The same sums of the same terms in the same order, so the same
         numbers: tangent k of inner variable i, ``_g<i>_<k>`` there, is
         ``G[base_i + q]`` here, where q is the position of tear k in an order
-        that makes each variable's dependence on the tears a run of positions
-        (tears sorted by how many inner variables depend on them).  Positions
+        that makes each variable's dependence on the tears a few runs of
+        positions (:func:`_tangent_order`: the tree of the Newton matrix's
+        pattern in depth-first order, tears sorted by how many inner variables
+        depend on them within a node).  Positions
         with the same terms are written by one loop.  ``G`` (``$bg-tangents``)
-        follows ``V`` in ``work``.
+        follows ``V`` in ``work``.  ``zero``: the whole matrix is zeroed first;
+        otherwise only the entries of its pattern (``res_masks``) are written,
+        those without terms as 0.0, and the rest is left as it was.
         """
         nm, L, n = self.nm, self.lines, b.size
         masks = b.masks
@@ -664,7 +699,7 @@ class _Emitter:
             for k in range(n):
                 if (m >> k) & 1:
                     count[k] += 1
-        order = sorted(range(n), key=lambda k: (-count[k], k))  # position -> tear
+        order = _tangent_order(list(b.res_masks), count)  # position -> tear
         pos = [0] * n
         for q, k in enumerate(order):
             pos[k] = q
@@ -696,6 +731,41 @@ class _Emitter:
         for i in sorted(same):
             r = same[i]
             last[r] = max(last.get(r, r), last.get(i, i))
+        # a copy ``a = c*b`` by any other factor c (a number or a value) that
+        # one term ``d*a`` reads is not stored either: that term reads
+        # ``d*(c*G_b)``, the same products in the same order as ``d*G_a`` with
+        # ``G_a = c*G_b``, so the same bits (the 56-DOF robot: 683 copies by
+        # link inertias and 196 by values, 11.3 k of its 34 k tangent
+        # doubles); chains of them nest
+        readers: dict = {}
+        for parts in list(b.partials) + list(b.res_partials):
+            for x, _ in parts:
+                if x in local:
+                    readers[local[x]] = readers.get(local[x], 0) + 1
+        roots = set(same.values())
+        nest: dict = {}  # inner index -> (index whose doubles its reader reads, factor texts innermost first)
+        for i, (a, parts) in enumerate(zip(b.inner, b.partials)):
+            if i in same or i in roots or readers.get(i) != 1 or len(parts) != 1:
+                continue
+            x, c = parts[0]
+            if x not in local or c == 0 or masks[a.symbol] != masks[x] or not masks[x]:
+                continue
+            j = local[x]
+            if c.is_Number:
+                text = nm.expr(c)
+            else:  # a factor computed at run time, once, as for a stored copy
+                pd[0] += 1
+                text = f"{prefix}pd{pd[0]}"
+                self.define(text, nm.expr(c), ind)
+            if j in nest:
+                src, fs = nest[j][0], nest[j][1] + [text]
+            elif j in same:  # G_j = s*G_r, s = +-2^k: c*(s*g) is (c*s)*g exactly
+                src = same[j]
+                fs = [_c_double(float(c) * scale[j]) if c.is_Number else f"{_c_double(scale[j])}*{text}"]
+            else:
+                src, fs = j, [text]
+            nest[i] = (src, fs)
+            last[src] = max(last.get(src, src), last.get(i, i))
         free: dict = {}  # size -> offsets
         expiring: dict = {}  # inner index j -> (offset, size) of tangents last read by j
         top = 0
@@ -743,7 +813,16 @@ class _Emitter:
             parts = []
             for j in sig:
                 x, d = pn[j]
-                parts.append(d if x in tear_k else f"{d}*G[{base[local[x]]} + {q}]")
+                if x in tear_k:
+                    parts.append(d)
+                elif local[x] in nest:
+                    src, fs = nest[local[x]]
+                    text = f"G[{base[src]} + {q}]"
+                    for f in fs:
+                        text = f"(({f})*{text})"
+                    parts.append(f"{d}*{text}")
+                else:
+                    parts.append(f"{d}*G[{base[local[x]]} + {q}]")
             return " + ".join(parts) if parts else "0.0"
 
         def write(lhs, pn, segs) -> None:
@@ -760,6 +839,8 @@ class _Emitter:
                 if same[i] in base:
                     base[i] = base[same[i]]
                 continue
+            if i in nest:
+                continue
             pn = partials(parts)
             qs = positions(masks[a.symbol])
             if not qs:
@@ -773,11 +854,13 @@ class _Emitter:
             write(lambda q, o=base[i]: f"G[{o} + {q}]", pn, segments(pn, qs))
             expiring.setdefault(last.get(i, i), []).append((off, size))
         self.tangents = max(self.tangents, top)
-        L.append(f"{ind}for (int i_ = 0; i_ < {n * n}; ++i_) work[{jo} + i_] = 0.0;")
+        if zero:
+            L.append(f"{ind}for (int i_ = 0; i_ < {n * n}; ++i_) work[{jo} + i_] = 0.0;")
         table = "{" + ", ".join(str(k) for k in order) + "}"
         for r, (parts, mask) in enumerate(zip(b.res_partials, b.res_masks)):
             pn = partials(parts)
-            segs = [sg for sg in segments(pn, positions(mask)) if sg[2]]
+            # zero=False: every entry of the pattern is written, those without terms as 0.0
+            segs = [sg for sg in segments(pn, positions(mask)) if sg[2] or not zero]
             for s0, s1, sig in segs:
                 if s1 - s0 == 1:
                     L.append(f"{ind}work[{jo + r * n + order[s0]}] = {terms(pn, sig, str(s0))};")
@@ -866,6 +949,45 @@ _SIG = ("(double t, const double *BG__RESTRICT x, const double *BG__RESTRICT u, 
         "{extra}double *BG__RESTRICT work)")
 
 
+def _tangent_order(res_masks: list, count: list) -> list:
+    """Positions of a linear block's tears in its tangent arrays (position -> tear), for few runs.
+
+    Tears whose rows of the Newton matrix's pattern (with the diagonal) are
+    the same form one node; a node's parent is the node with the smallest row
+    that strictly contains its row.  On a mechanism the pattern is the tree's
+    (a row: the joint's ancestors and its subtree), the nodes are the serial
+    runs of joints, and this is the tree, which is walked depth first
+    (children by their first tear); within a node tears go by decreasing
+    ``count`` (how many inner variables depend on them), then by index.
+    Then a variable's dependence (a path to the root and a subtree) is a few
+    runs of positions, which :meth:`_Emitter._loop_tangents` writes as loops;
+    sorting all tears by ``count`` alone interleaves equal branches (the
+    56-DOF robot's two arms and eight fingers: 4.3 times as many runs).
+    Positions only place values: each tangent is the same sum of the same
+    terms in any order.  A dense pattern is one node: ``count`` order.
+    """
+    n = len(res_masks)
+    nodes: dict = {}
+    for k in range(n):
+        nodes.setdefault(res_masks[k] | (1 << k), []).append(k)
+    rows = list(nodes)
+    size = {r: bin(r).count("1") for r in rows}
+    kids: dict = {}
+    for r in rows:
+        up = None
+        for o in rows:
+            if o != r and o & r == r and (up is None or (size[o], min(nodes[o])) < (size[up], min(nodes[up]))):
+                up = o
+        kids.setdefault(up, []).append(r)
+    order: list = []
+    stack = sorted(kids.get(None, []), key=lambda r: min(nodes[r]), reverse=True)
+    while stack:
+        r = stack.pop()
+        order.extend(sorted(nodes[r], key=lambda k: (-count[k], k)))
+        stack.extend(sorted(kids.get(r, []), key=lambda o: min(nodes[o]), reverse=True))
+    return order
+
+
 def _macro_defines() -> str:
     """Fallback definitions of the math.h macros sympy's printer uses (not C99)."""
     seen = {}
@@ -938,7 +1060,9 @@ def _function(system, layout, name: str, outs: tuple, steps: list, setup, voff: 
         else:
             em.step(st)
     _check_flushed(em, name)
-    em.lines, n_tw, _ = template.rewrite(em.lines) if template.enabled(len(em.lines)) else (em.lines, 0, None)
+    looped = template.enabled(len(em.lines))  # by the program's own items
+    em.lines = _hoist_trig(em.lines)
+    em.lines, n_tw, _ = template.rewrite(em.lines) if looped else (em.lines, 0, None)
     sig = _SIG.format(extra="".join(f"double *BG__RESTRICT {o}, " for o in outs))
     prologue = "    (void)t; (void)x; (void)u; (void)p; (void)work;"
     if not chunked:
@@ -1013,6 +1137,32 @@ def _drop_copies(items: list[str]) -> list[str]:
 
 #: a sine or cosine of the inputs of a call (x, u, p, t and numbers, no brackets inside)
 _TRIG = re.compile(r"\b(?:sin|cos)\((?:[xup]\[\d+\]|\bt\b|[0-9.eE]+|[ +\-*/])+\)")
+
+
+def _hoist_trig(lines: list[str]) -> list[str]:
+    """Each sin/cos of the call's inputs that the function writes more than once, as one local first.
+
+    The same call on the same double gives the same bits, so the values do
+    not change; the calls do (the 56-DOF robot's RHS: 370 sincos a call,
+    each angle and each link's alpha in three or four products, before this).
+    The locals ``b0_tr<k>`` (no block is number 0) go first, ahead of the
+    template rewrite and the chunk split, which treat them as any local.
+    """
+    count: dict = {}
+    for it in lines:
+        if "sin(" in it or "cos(" in it:
+            for call in _TRIG.findall(it):
+                count[call] = count.get(call, 0) + 1
+    shared = [c for c, k in count.items() if k > 1]  # first appearance: no hash order
+    if not shared:
+        return lines
+    name = {c: f"b0_tr{k + 1}" for k, c in enumerate(shared)}
+
+    def sub(m):
+        return name.get(m.group(0), m.group(0))
+
+    return [f"    const double {name[c]} = {c};" for c in shared] + \
+        [_TRIG.sub(sub, it) if ("sin(" in it or "cos(" in it) else it for it in lines]
 
 
 def _shared_trig(chunks: list, base: int) -> tuple[list, list[str]]:
