@@ -81,6 +81,13 @@ MIN_FILL_STAGE = 200
 MIN_TEARS = 3
 #: group sizes tried (neighbouring instance groups merged, see _cluster); the cheapest is kept
 CLUSTER_SIZES = (1, 2, 4, 6)
+#: the group size taken is the smallest whose estimated cost (tangent terms and elimination
+#: flops) is within this factor of the cheapest: the estimate counts no code, and one small
+#: group's code is a short loop body that template.py repeats from the instruction cache (chain
+#: N = 64, docs/benchmarks.md "Chains, third session": groups of 2 links estimated 0.5 % dearer
+#: than groups of 4, 6.5 M against 7.0 M instructions for 20 calls, 0.62 against 0.93 MB of
+#: machine code, 28.6 against 33-34 us per call)
+CLUSTER_SLACK = 1.05
 #: the structured form is used when its estimated cost is below GAIN x the dense one
 GAIN = 0.95
 #: in a chunked C function the dense form is a compact loop over the tangents (``flat_linear_block``):
@@ -441,15 +448,20 @@ def _bits(mask: int) -> list[int]:
     return out
 
 
-def group_order(res_masks: list[int], group: list) -> list | None:
-    """The groups leaves to root when the groups' coupling graph is a forest (each tree
-    rooted at its centre), else None."""
+def _coupling_graph(res_masks: list[int], group: list):
     g = nx.Graph()
     g.add_nodes_from(sorted(set(group), key=str))
     for i, m in enumerate(res_masks):
         for k in _bits(m):
             if group[i] != group[k]:
                 g.add_edge(group[i], group[k])
+    return g
+
+
+def group_order(res_masks: list[int], group: list) -> list | None:
+    """The groups leaves to root when the groups' coupling graph is a forest (each tree
+    rooted at its centre), else None."""
+    g = _coupling_graph(res_masks, group)
     if not nx.is_forest(g):
         return None
     order = []
@@ -458,6 +470,60 @@ def group_order(res_masks: list[int], group: list) -> list | None:
         root = min(nx.center(tree), key=str)
         order.extend(nx.dfs_postorder_nodes(tree, root))
     return order
+
+
+#: root groups tried per tree of the coupling graph by :func:`group_orders` (its centre, its
+#: leaves, its groups of highest degree; at most this many)
+ROOT_CANDIDATES = 8
+
+
+def group_orders(res_masks: list[int], group: list) -> list[list]:
+    """Orders leaves to root (as :func:`group_order`) for several roots of each tree; [] if no forest.
+
+    The cost of eliminating a group into its neighbour is not symmetric: along a chain of
+    links, eliminating from the free end towards the base (the articulated-body direction:
+    a link's 6 wrench components become a function of its parent's 6 acceleration components)
+    costs about half as much per link as eliminating from the base outwards (where a link's
+    acceleration drags every joint acceleration below it).  The centre, which
+    :func:`group_order` takes, does half the chain each way.  Here every tree's candidate
+    roots (its centre, then its leaves, then its groups of highest degree, by name, up to
+    :data:`ROOT_CANDIDATES`) are tried *together*: order j roots each tree at its j-th
+    candidate (its last when it has fewer).  The first order is :func:`group_order`'s.
+    """
+    g = _coupling_graph(res_masks, group)
+    if not nx.is_forest(g):
+        return []
+    comps = []
+    for comp in sorted(nx.connected_components(g), key=lambda c: min(map(str, c))):
+        tree = g.subgraph(comp)
+        cands = [min(nx.center(tree), key=str)]
+        for c in sorted((x for x in tree if tree.degree(x) <= 1), key=str) + \
+                sorted(tree, key=lambda x: (-tree.degree(x), str(x))):
+            if c not in cands and len(cands) < ROOT_CANDIDATES:
+                cands.append(c)
+        comps.append((tree, cands))
+    orders = []
+    for j in range(max(len(c) for _t, c in comps)):
+        order = []
+        for tree, cands in comps:
+            order.extend(nx.dfs_postorder_nodes(tree, cands[min(j, len(cands) - 1)]))
+        orders.append(order)
+    return orders
+
+
+def best_elimination(res_masks: list[int], group: list, least_fill: bool = True) -> list:
+    """``[(flops, steps, order), ...]`` of :func:`elimination` over :func:`group_orders`, cheapest first.
+
+    Without a forest of groups: the one order :func:`elimination` takes (``order`` None)."""
+    out = []
+    orders = group_orders(res_masks, group) if group is not None else []
+    for j, order in enumerate(orders or [None]):
+        el = elimination(res_masks, group, least_fill, order=order) if order is not None else \
+            elimination(res_masks, group, least_fill)
+        if el is not None:
+            out.append((el[1], j, el[0], order))
+    out.sort(key=lambda t: (t[0], t[1]))
+    return [(f, st, o) for f, _j, st, o in out]
 
 
 def _fill(k: int, p: int, rows: dict, cols: dict) -> int:
@@ -472,7 +538,7 @@ def _fill(k: int, p: int, rows: dict, cols: dict) -> int:
 
 
 def elimination(res_masks: list[int], group: list | None = None, least_fill: bool = True,
-                forbidden: frozenset | set = frozenset()) -> tuple[list, int] | None:
+                forbidden: frozenset | set = frozenset(), order: list | None = None) -> tuple[list, int] | None:
     """Static sparse LU of a matrix with row patterns ``res_masks``: (steps, flops), or None.
 
     Pivots are the entries of a perfect matching of rows to columns (the
@@ -487,10 +553,12 @@ def elimination(res_masks: list[int], group: list | None = None, least_fill: boo
     column that loses its row takes another by an augmenting path, the rest of
     the matching kept), and a column still matched on one waits until an
     earlier step has modified that entry; None if the order cannot then be
-    completed.  With nothing forbidden the result is the order above.
+    completed.  With nothing forbidden the result is the order above.  ``order``: the groups
+    in this order instead (one of :func:`group_orders`).
     """
     n = len(res_masks)
-    order = group_order(res_masks, group) if group is not None else None
+    if order is None and group is not None:
+        order = group_order(res_masks, group)
     rows = {i: set(_bits(m)) for i, m in enumerate(res_masks)}
     if all(i in rows[i] for i in range(n)):
         row_of = list(range(n))
@@ -757,34 +825,31 @@ def chunked_plan(b) -> Plan | None:
 
 
 def _plan(b) -> Plan | None:
-    best = None
+    costs = []
     for size in CLUSTER_SIZES:  # the cheapest granularity, by the structure alone
         blk, ngroups = local_block(b, size, structure_only=True)
         if blk is None:
             continue
-        el = elimination(blk.res_masks, blk.groups, least_fill=False)
-        if el is None:
+        els = best_elimination(blk.res_masks, blk.groups, least_fill=False)
+        if not els:
             continue
-        cost = _tangent_cost(blk) + el[1]
-        if best is None or cost < best[0]:
-            best = (cost, size)
-    if best is None:
+        costs.append((_tangent_cost(blk) + els[0][0], size))
+    if not costs:
         return None
+    # the smallest groups whose estimated cost is within CLUSTER_SLACK of the cheapest
+    least = min(c for c, _s in costs)
+    best = min(((c, s) for c, s in costs if c <= CLUSTER_SLACK * least), key=lambda t: t[1])
     if PIVOTING == "block":
         return _block_plan(b)
     blk, ngroups = local_block(b, best[1])
     if blk is None:
         return None
-    el = elimination(blk.res_masks, blk.groups)
-    if el is None:
+    els = best_elimination(blk.res_masks, blk.groups)
+    if not els:
         return None
-    steps, flops = el
     n = b.size
     # the dense LU is a loop with pivot search and row swaps: about twice the cost per flop
     dense = _tangent_cost(b) + 2 * (2 * n ** 3 // 3 + 2 * n * n)
-    cost = _tangent_cost(blk) + flops
-    if MODE != "structured" and not cost < GAIN * dense:
-        return None
     blk._point = getattr(b, "_point", None)
     if PIVOTING == "block":
         el = block_elimination(blk.res_masks, blk.groups, _point_rows(blk, None))
@@ -797,14 +862,19 @@ def _plan(b) -> Plan | None:
         plan = Plan(blk, steps, ngroups, cost, dense)
         plan.cluster = best[1]
         return plan
-    el = _safe_order(blk, steps, flops)
-    if el is None:
-        return None
-    if el[0] is not steps:
-        steps, flops = el
-        cost = _tangent_cost(blk) + flops
-        if MODE != "structured" and not cost < GAIN * dense:
+    # the cheapest order of the groups (by root) whose static pivots are safe
+    for flops, steps, order in els:
+        if MODE != "structured" and not _tangent_cost(blk) + flops < GAIN * dense:
             return None
+        el = _safe_order(blk, steps, flops, order)
+        if el is not None:
+            break
+    else:
+        return None
+    steps, flops = el
+    cost = _tangent_cost(blk) + flops
+    if MODE != "structured" and not cost < GAIN * dense:
+        return None
     plan = Plan(blk, steps, ngroups, cost, dense)
     plan.cluster = best[1]
     return plan
@@ -825,13 +895,14 @@ CANCELLED = 1e-10
 PIVOT_ROUNDS = 0
 
 
-def _safe_order(blk, steps: list, flops: int) -> tuple[list, int] | None:
+def _safe_order(blk, steps: list, flops: int, order: list | None = None) -> tuple[list, int] | None:
     """``(steps, flops)`` of a static order of ``blk`` without unsafe pivots, or None.
 
     ``steps`` itself when it has none (see :func:`_unsafe_pivots`); else the
     elimination again with the unsafe positions and every entry vanishing at
     the initial point forbidden as pivots, the forbidden set growing with the
-    unsafe pivots of each new order, up to :data:`PIVOT_ROUNDS` times.
+    unsafe pivots of each new order, up to :data:`PIVOT_ROUNDS` times (``order``: the groups'
+    order ``steps`` was made with).
     """
     forbidden: set = set()
     rows = _point_rows(blk)
@@ -844,7 +915,7 @@ def _safe_order(blk, steps: list, flops: int) -> tuple[list, int] | None:
         if not forbidden:
             forbidden = _vanishing_entries(rows)
         forbidden.update(unsafe)
-        el = elimination(blk.res_masks, blk.groups, forbidden=forbidden)
+        el = elimination(blk.res_masks, blk.groups, forbidden=forbidden, order=order)
         if el is None:
             return None
         steps, flops = el
