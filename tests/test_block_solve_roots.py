@@ -158,3 +158,24 @@ def test_the_group_size_is_the_smallest_within_the_slack(monkeypatch):
         plan = blocksolve.plan_for(b)
         assert plan is not None and plan.cluster == want, (slack, costs, plan and plan.cluster)
     assert min(costs) == min(blocksolve.CLUSTER_SIZES)   # slack 10: the smallest groups
+
+
+def test_the_first_pass_prints_no_products_by_zero(monkeypatch):
+    """At tears = 0 the tears' terms are dropped before printing (``ZERO_FOLD``): the structured C
+    has no ``0.0*x`` (which gcc must execute), and still gives the dense solve's derivatives."""
+    import re
+    import shutil
+
+    from bondgraph.codegen.c import compile_c_model, generate_c
+
+    monkeypatch.setattr(blocksolve, "MODE", "structured")
+    system = compile_model(chain_model(5, 3))
+    assert any(blocksolve.plan_for(b) for b in system.blocks if b.linear)
+    src = generate_c(system, jacobian=False)
+    assert "static sparse LU" in src
+    assert not re.findall(r"(?<![\w.])0\.0\*|\*0\.0(?![\d.eE])", src)
+    if shutil.which("gcc") is None:
+        return
+    structured = compile_c_model(system)
+    dense, _ = _numpy(system, "dense", monkeypatch)
+    assert _compare(system, structured, dense, 6) < TOL

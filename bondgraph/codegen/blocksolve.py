@@ -99,6 +99,10 @@ MAX_MULTIPLIER = 1e12
 #: the smaller structured C code (no +-1 products, no copies, no dead second pass); False: the
 #: plain form, for the line counts of docs/benchmarks.md only
 SHRINK = True
+#: the structured C solve's first pass (tears = 0) and residuals are printed with the tears
+#: substituted by 0 and simplified (no ``0.0*x`` products, no ``x + 0.0``); False: the tears'
+#: names replaced by ``0.0`` in the printed text, as before
+ZERO_FOLD = True
 #: local tear counts above this get no dense fallback (its matrix would not fit): a failed pivot is an error
 MAX_FALLBACK = 1200
 
@@ -1049,7 +1053,6 @@ def emit_solve(plan: Plan, rows: list, res: list[str], emit, prefix: str = "_",
     """
     cur: dict = {}
     count = [0]
-
     def new(kind: str) -> str:
         count[0] += 1
         return f"{pre}{kind}{count[0]}"
@@ -1521,9 +1524,19 @@ def emit_c(em, plan: Plan, original, ind: str, singular: int, nan: int, live=Non
     first = [nm.fresh(s) for s in inner_syms]
     texts = [nm.expr(a.expr) if (need1[i] or need2[i]) else None for i, a in enumerate(b.inner)]
     start = len(L)
+    # at tears = 0 the tears' terms vanish exactly: substituted before printing (ZERO_FOLD), so
+    # that no product by 0.0 is printed (gcc keeps 0.0*x: it is not 0 for an infinite x), and an
+    # inner variable that is then a number is that number in its readers
+    zero: dict = {tv: sp.Integer(0) for tv in b.tears} if ZERO_FOLD else {}
     for i, (lhs, text) in enumerate(zip(first, texts)):
         if need1[i]:
-            define(lhs, _TEAR_MARK.sub("0.0", text))
+            if ZERO_FOLD and depends[i]:
+                e0 = b.inner[i].expr.xreplace(zero)
+                if e0.is_Number:
+                    zero[inner_syms[i]] = e0
+                define(lhs, nm.expr(e0))
+            else:
+                define(lhs, _TEAR_MARK.sub("0.0", text))
     tally("inner, tears = 0", start)
     for tv in b.tears:
         nm.names[tv] = "0.0"
@@ -1531,7 +1544,7 @@ def emit_c(em, plan: Plan, original, ind: str, singular: int, nan: int, live=Non
     start = len(L)
     res = [f"{P}r{i}" for i in range(n)]
     for i, r in enumerate(b.residuals):
-        L.append(f"{ind}const double {P}r{i} = work[{ro + i}] = {nm.expr(r)};")
+        L.append(f"{ind}const double {P}r{i} = work[{ro + i}] = {nm.expr(r.xreplace(zero) if zero else r)};")
     tally("residuals", start)
     # 3. tangents and matrix entries
     start = len(L)
