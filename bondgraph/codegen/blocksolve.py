@@ -23,8 +23,9 @@ Here the same block is torn again *locally*:
    one per structural nonzero of each variable's mask) cost O(size);
 4. it is solved by a sparse LU whose elimination order is fixed when the code
    is generated (Markowitz, minimum fill; on a tree of groups, leaves to root,
-   without fill-in — the articulated-body recursion), printed as straight-line
-   code over the nonzeros.  Each multiplier is checked at run time; when one
+   without fill-in — the articulated-body recursion — towards the cheapest of
+   several roots, :func:`best_elimination`: for a chain its base, not its
+   centre), printed as straight-line code over the nonzeros.  Each multiplier is checked at run time; when one
    is not finite or exceeds :data:`MAX_MULTIPLIER` (a zero or tiny pivot of the
    static order), the same matrix is solved by dense LU with partial pivoting
    instead, so no nonsingular block is refused.

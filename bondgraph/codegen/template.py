@@ -26,7 +26,9 @@ elimination step of every group of the structured solve, ...  Here such a
   loop, locals that later plain statements read are loaded from their slot
   after it.
 
-Each statement keeps its expression text, with only its operands' names
+Before the runs are searched, each sin/cos of the inputs that several items
+compute becomes one local (:func:`hoist_trig`), so that a loop over the links
+computes each angle once.  Each statement keeps its expression text, with only its operands' names
 changed, so the program computes the same IEEE operations in the same order
 for every value: the derivatives are bitwise equal to the unrolled program's
 (``tests/test_c_template.py``).  Only one-line ``const double`` definitions
