@@ -168,22 +168,6 @@ def test_mobile_manipulator(monkeypatch):
     assert_bitwise(system, plain, looped, seed=3, n=10)
 
 
-def test_trig_of_the_inputs_is_hoisted_once():
-    """A sin/cos of the inputs computed by several one-line items: one local, before its first user."""
-    items = ["    const double v1 = 2.0*sin(0.5 + x[0]);",
-             "    const double v2 = cos(0.5 + x[0])*sin(0.5 + x[0]);",
-             "    const double v3 = v1*cos(x[1]);",                        # once: left alone
-             "    dx[0] = v2 + cos(0.5 + x[0]);",
-             "    { /* a braced item keeps its own calls */ work[3] = sin(0.5 + x[0]); }"]
-    out = template.hoist_trig(items)
-    assert out[0] == "    const double b0_trig0 = sin(0.5 + x[0]);"
-    assert out[1] == "    const double v1 = 2.0*b0_trig0;"
-    assert out[2] == "    const double b0_trig1 = cos(0.5 + x[0]);"
-    assert out[3] == "    const double v2 = b0_trig1*b0_trig0;"
-    assert out[4:] == [items[2], "    dx[0] = v2 + b0_trig1;", items[4]]
-    assert template.hoist_trig(items[2:3]) == items[2:3]
-
-
 def test_identical_chain_computes_each_angle_once(monkeypatch):
     """In the looped C of the identical chain each sin/cos text of bg_derivatives appears once (the
     loop over the links computes each angle once, not again in the next copy); numbers bitwise equal."""

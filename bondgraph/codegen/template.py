@@ -27,7 +27,7 @@ elimination step of every group of the structured solve, ...  Here such a
   after it.
 
 Before the runs are searched, each sin/cos of the inputs that several items
-compute becomes one local (:func:`hoist_trig`), so that a loop over the links
+compute has become one local (``c._hoist_trig``), so that a loop over the links
 computes each angle once.  Each statement keeps its expression text, with only its operands' names
 changed, so the program computes the same IEEE operations in the same order
 for every value: the derivatives are bitwise equal to the unrolled program's
@@ -284,49 +284,6 @@ def _index(expr_base: str, seq: list[int], table: list) -> str:
 _LOCAL = re.compile(r"\b(?:v\d+|b\d+pd\d+|b\d+_[a-z]+\d+(?:_\d+)?)\b")
 
 
-#: a sin/cos of the call's inputs and literals only (as ``c._TRIG``)
-_TRIG = re.compile(r"\b(?:sin|cos)\((?:[xup]\[\d+\]|\bt\b|[0-9.eE]+|[ +\-*/])+\)")
-#: hoist each sin/cos of the inputs that several items compute into one local (see :func:`hoist_trig`)
-HOIST_TRIG = True
-
-
-def hoist_trig(items: list[str]) -> list[str]:
-    """Each sin/cos of the inputs that one-line items compute more than once, computed once.
-
-    The call gets a local ``b0_trig<k>`` (no block has number 0), defined just
-    before the first item that computes it; every one-line item without braces
-    or comments reads the local instead (the others keep their calls).  Unrolled, gcc computes each such call once per function
-    anyway (one ``sincos`` per angle); in a loop over the copies of a run, the
-    copy that uses angle i + 1 next to angle i would compute both, and the next
-    copy angle i + 1 again: the MDH chains' kinematics took three ``sincos``
-    per joint instead of one.  The same call on the same double gives the same
-    bits, so no number changes.
-    """
-    def plain(it):  # a one-line item without braces or comments (as :func:`_parse` takes)
-        return "\n" not in it and "{" not in it and "/*" not in it and ("sin(" in it or "cos(" in it)
-
-    count: dict = {}
-    for it in items:
-        if plain(it):
-            for c in _TRIG.findall(it):
-                count[c] = count.get(c, 0) + 1
-    many = {c for c, k in count.items() if k > 1}
-    if not many:
-        return items
-    name: dict = {}
-    out = []
-    for it in items:
-        if not plain(it):
-            out.append(it)
-            continue
-        for c in dict.fromkeys(_TRIG.findall(it)):
-            if c in many and c not in name:
-                name[c] = f"b0_trig{len(name)}"
-                out.append(f"    const double {name[c]} = {c};")
-        out.append(_TRIG.sub(lambda m: name.get(m.group(0), m.group(0)), it))
-    return out
-
-
 def rewrite(items: list[str], runs: list | None = None) -> tuple[list[str], int, list]:
     """``items`` with every run of :func:`find_runs` written as one loop.
 
@@ -337,8 +294,6 @@ def rewrite(items: list[str], runs: list | None = None) -> tuple[list[str], int,
     (new items, number of template slots in ``work`` from ``@TW@`` on, the
     runs used).
     """
-    if runs is None and HOIST_TRIG:
-        items = hoist_trig(items)
     parsed = _parse_all(items)
     memo: dict = {}
     if runs is None:
