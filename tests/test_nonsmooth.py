@@ -225,6 +225,7 @@ def test_cli_simulates_the_model(tmp_path, backend):
     assert proc.returncode == 0, proc.stderr
     with open(out, newline="") as fh:
         rows = list(csv.reader(fh))
-    cols = {h: np.array([float(r[k]) for r in rows[1:]]) for k, h in enumerate(rows[0])}
+    # the header names carry their units since the CSV gained them ("time [s]"): read the bare names
+    cols = {h.split(" [")[0]: np.array([float(r[k]) for r in rows[1:]]) for k, h in enumerate(rows[0])}
     for name in SIGNALS:
         assert _error(cols["time"], cols[name], name) <= 1e-7, name
