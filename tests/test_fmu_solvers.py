@@ -37,7 +37,9 @@ class Ode(ctypes.Structure):
                 ("work", ctypes.POINTER(ctypes.c_double)), ("iwork", ctypes.POINTER(ctypes.c_int)),
                 ("overshoot", ctypes.c_int), ("t_end", ctypes.c_double), ("cont_valid", ctypes.c_int),
                 ("dense_valid", ctypes.c_int), ("t_a", ctypes.c_double), ("t_prev", ctypes.c_double),
-                ("h_a", ctypes.c_double)]
+                ("h_a", ctypes.c_double), ("stiff_detect", ctypes.c_int), ("stiff", ctypes.c_int),
+                ("stiff_hits", ctypes.c_int), ("calm_hits", ctypes.c_int), ("n_switches", ctypes.c_long),
+                ("auto_method", ctypes.c_int), ("t_switch", ctypes.c_double)]
 
 
 @pytest.fixture(scope="module")
@@ -53,6 +55,11 @@ def lib(tmp_path_factory):
     so.bg_ode_bdf.restype = ctypes.c_int
     so.bg_ode_rodas4.argtypes = so.bg_ode_bdf.argtypes[:2] + [JAC] + so.bg_ode_bdf.argtypes[3:]
     so.bg_ode_rodas4.restype = ctypes.c_int
+    for name in ("bg_ode_auto", "bg_ode_dop853"):
+        fn = getattr(so, name)
+        fn.argtypes = [ctypes.POINTER(Ode), RHS, ctypes.c_void_p, ctypes.c_double, ctypes.c_double,
+                       ctypes.POINTER(ctypes.c_double)]
+        fn.restype = ctypes.c_int
     return so
 
 
@@ -79,6 +86,13 @@ class Solver:
         xb = (ctypes.c_double * self.n)(*x)
         rc = self.lib.bg_ode_bdf(ctypes.byref(self.s), self.cb, None, None, t0, t1, xb)
         assert rc == 0, f"bg_ode_bdf returned {rc}"
+        return np.array(xb[:])
+
+    def run_explicit(self, name, t0, t1, x):
+        """bg_ode_auto or bg_ode_dop853 (no Jacobian argument)."""
+        xb = (ctypes.c_double * self.n)(*x)
+        rc = getattr(self.lib, name)(ctypes.byref(self.s), self.cb, None, t0, t1, xb)
+        assert rc == 0, f"{name} returned {rc}"
         return np.array(xb[:])
 
     def run_rodas4(self, t0, t1, x, jac):
@@ -292,3 +306,84 @@ def test_bdf_mechanical_form_matches_expm(lib):
     # or S in the back-substitution: 4000-12400 steps)
     assert s.s.n_jac <= 2
     assert s.s.n_accepted < 3000 and s.s.n_rhs < 4000
+
+
+# ---------------------------------------------------------------------------
+# bg_ode_auto (_solver = 4): the stiffness switch
+# ---------------------------------------------------------------------------
+
+def test_auto_switches_to_bdf_on_stiff_linear(lib):
+    """The stiff linear system (eigenvalues to -1e5): auto finds it stiff (Hairer's test on
+    DOP853's steps) and finishes with BDF, matching expm, with far fewer evaluations than
+    DOP853 (stability-bound: 2.0 * 1e5 / 6.1 = 33,000 steps of 12 evaluations)."""
+    A = stiff_linear()
+    x0 = np.linspace(1.0, 2.0, A.shape[0])
+    exact = expm(2.0 * A) @ x0
+    auto = Solver(lib, A.shape[0], lambda t, x: A @ x, rtol=1e-6, atol=1e-8)
+    xa = auto.run_explicit("bg_ode_auto", 0.0, 2.0, x0)
+    assert np.max(np.abs(xa - exact)) < 100 * 1e-6 * np.max(np.abs(x0))  # stated: 100 rtol
+    assert auto.s.n_switches >= 1 and auto.s.stiff == 1
+    dop = Solver(lib, A.shape[0], lambda t, x: A @ x, rtol=1e-6, atol=1e-8)
+    dop.run_explicit("bg_ode_dop853", 0.0, 2.0, x0)
+    assert dop.s.n_rhs > 2.0 * 1e5 / 6.5 * 12 * 0.9  # the explicit stability bound
+    assert auto.s.n_rhs < dop.s.n_rhs / 20
+
+
+@pytest.mark.parametrize("split", [1, 200])
+def test_auto_stays_dop853_on_nonstiff_oscillator(lib, split):
+    """x'' = -x - 0.1 x' (eigenvalues -0.05 +- 1i): never stiff; auto takes exactly
+    DOP853's steps and evaluations (the test costs no evaluations), against the analytic
+    solution."""
+    A = np.array([[0.0, 1.0], [-1.0, -0.1]])
+    x0 = np.array([1.0, 0.0])
+    T = 20.0
+    runs = {}
+    for name in ("bg_ode_auto", "bg_ode_dop853"):
+        s = Solver(lib, 2, lambda t, x: A @ x, rtol=1e-8, atol=1e-10, overshoot=True)
+        x = x0.copy()
+        ts = np.linspace(0.0, T, split + 1)
+        for a, b in zip(ts[:-1], ts[1:]):
+            x = s.run_explicit(name, a, b, x)
+        runs[name] = (s, x)
+    sa, xa = runs["bg_ode_auto"]
+    sd, xd = runs["bg_ode_dop853"]
+    assert sa.s.n_switches == 0 and sa.s.stiff == 0
+    assert sa.s.n_rhs == sd.s.n_rhs and sa.s.n_accepted == sd.s.n_accepted  # margin: none
+    assert np.max(np.abs(xa - expm(T * A) @ x0)) < 1e-6  # |x| <= 1; stated: 100 rtol
+
+
+def test_auto_returns_to_dop853_when_stiffness_ends(lib):
+    """x' = -a(t) (x - cos t), a = 1e4 for t < 1, then 1: stiff, then not.  Auto goes to
+    BDF, then back to DOP853 (two switches), against scipy's Radau at rtol 1e-12."""
+    def fun(t, x):
+        a = 1e4 if t < 1.0 else 1.0
+        return np.array([-a * (x[0] - np.cos(t)), -0.5 * x[1]])
+    x0 = np.array([0.0, 1.0])
+    s = Solver(lib, 2, fun, rtol=1e-8, atol=1e-10, overshoot=True)
+    x = x0.copy()
+    for a, b in zip(np.arange(0.0, 6.0, 0.5), np.arange(0.5, 6.5, 0.5)):
+        x = s.run_explicit("bg_ode_auto", a, b, x)
+    ref = solve_ivp(fun, (0, 6.0), x0, method="Radau", rtol=1e-12, atol=1e-14)
+    assert np.max(np.abs(x - ref.y[:, -1])) < 1e-6  # stated: 1e-6 at rtol 1e-8
+    assert s.s.n_switches >= 2 and s.s.stiff == 0 and s.s.auto_method == 2
+
+
+def test_auto_after_input_change_runs_dop853_then_bdf(lib):
+    """A call after a change (cont_valid, f0_valid cleared by the caller: new inputs) runs
+    DOP853 even when the model was found stiff; the next call with held inputs is BDF
+    again.  The stiff damper x' = -1e4 (x - u), u held per call, against the exact
+    solution x(t1) = u + (x(t0) - u) e^{-1e4 (t1 - t0)}."""
+    lam = 1e4
+    u = [0.0]
+    s = Solver(lib, 1, lambda t, x: np.array([-lam * (x[0] - u[0])]), rtol=1e-8, atol=1e-10,
+               overshoot=True)
+    x = s.run_explicit("bg_ode_auto", 0.0, 1.0, np.array([1.0]))
+    assert s.s.stiff == 1 and s.s.auto_method == 3
+    u[0] = 0.5
+    s.s.cont_valid = s.s.f0_valid = 0  # what bg_fmu.c does when an input changes
+    x = s.run_explicit("bg_ode_auto", 1.0, 1.001, x)
+    assert s.s.auto_method == 2  # DOP853 for the call after the change
+    assert abs(x[0] - (0.5 + (0.0 - 0.5) * np.exp(-lam * 0.001))) < 1e-7
+    x = s.run_explicit("bg_ode_auto", 1.001, 2.0, x)
+    assert s.s.auto_method == 3 and s.s.stiff == 1  # held: BDF again
+    assert abs(x[0] - 0.5) < 1e-7

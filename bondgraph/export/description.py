@@ -53,12 +53,17 @@ __all__ = [
     "SOLVER_DORMAND_PRINCE",
     "SOLVER_ROSENBROCK",
     "SOLVER_DOP853",
+    "SOLVER_BDF",
+    "SOLVER_AUTO",
 ]
 
 FMI_TYPES = ("ModelExchange", "CoSimulation")
 SOLVER_DORMAND_PRINCE = 0  # explicit adaptive Dormand-Prince 5(4)
 SOLVER_ROSENBROCK = 1  # stiff RODAS4 (Rosenbrock, L-stable, uses df/dx)
 SOLVER_DOP853 = 2  # Dormand-Prince 8(5,3), explicit, for tight tolerances
+SOLVER_BDF = 3  # variable-order BDF (NDF form), implicit, stiff models
+SOLVER_AUTO = 4  # DOP853 / BDF, switched by a stiffness test at run time
+SOLVER_CODES = (SOLVER_DORMAND_PRINCE, SOLVER_ROSENBROCK, SOLVER_DOP853, SOLVER_BDF, SOLVER_AUTO)
 
 
 # ---------------------------------------------------------------------------
@@ -471,8 +476,9 @@ def check_description(description: FmuDescription) -> None:
                 if not (isinstance(j, int) and 0 <= j < len(d.inputs)):
                     err(f"{what} {i}: input index {j!r} out of range")
     s = d.solver
-    if s.solver not in (SOLVER_DORMAND_PRINCE, SOLVER_ROSENBROCK, SOLVER_DOP853):
-        err(f"solver must be 0 (Dormand-Prince), 1 (Rosenbrock) or 2 (DOP853), not {s.solver!r}")
+    if isinstance(s.solver, bool) or s.solver not in SOLVER_CODES:
+        err(f"solver must be 0 (Dormand-Prince), 1 (Rosenbrock), 2 (DOP853), 3 (BDF) or 4 (auto), "
+            f"not {s.solver!r}")
     if not (_finite(s.rtol) and s.rtol > 0):
         err(f"rtol must be > 0, not {s.rtol!r}")
     if not (_finite(s.atol) and s.atol > 0):
@@ -681,7 +687,8 @@ def render_model_description(description: FmuDescription,
         var("_solver", lay.solver, tun,
             "Co-Simulation solver: 0 = Dormand-Prince 5(4) adaptive, 1 = RODAS4 stiff Rosenbrock, "
             "2 = DOP853 Dormand-Prince 8(5,3), 3 = BDF variable order, stiff, "
-            "4 = BDF while the inputs are held, DOP853 after a change",
+            "4 = auto: DOP853, BDF while a stiffness test finds the model stiff, DOP853 after an "
+            "input change",
             "Integer", {"start": str(int(s.solver)), "min": "0", "max": "4"})
         var("_n_steps", lay.n_steps, {"causality": "local", "variability": "discrete"},
             "Co-Simulation solver: accepted internal steps so far", "Integer", {})

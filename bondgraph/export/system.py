@@ -26,6 +26,8 @@ from typing import TYPE_CHECKING, Callable, Mapping
 
 from ..errors import BondGraphError, Diagnostic, ExportError
 from .description import (
+    SOLVER_AUTO,
+    SOLVER_BDF,
     SOLVER_DOP853,
     SOLVER_DORMAND_PRINCE,
     SOLVER_ROSENBROCK,
@@ -62,7 +64,8 @@ __all__ = [
 ]
 
 #: Co-Simulation solver names accepted by :func:`export_fmu`.
-SOLVERS = {"dopri5": SOLVER_DORMAND_PRINCE, "rodas4": SOLVER_ROSENBROCK, "dop853": SOLVER_DOP853}
+SOLVERS = {"dopri5": SOLVER_DORMAND_PRINCE, "rodas4": SOLVER_ROSENBROCK, "dop853": SOLVER_DOP853,
+           "bdf": SOLVER_BDF, "auto": SOLVER_AUTO}
 
 #: Default Co-Simulation solver: DOP853 when the tolerance an importer will use
 #: (the ``DefaultExperiment`` tolerance, else ``rtol``) is below this, else dopri5.
@@ -518,8 +521,8 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
     if solver is None:  # DOP853 pays off at tight tolerances (docs/fmu.md, "Co-Simulation solvers")
         tight = (tolerance if tolerance is not None else rtol) < DOP853_BELOW
         solver = "dop853" if tight else "dopri5"
-    if solver not in SOLVERS:
-        raise ExportError(f"unknown solver {solver!r} (use {' or '.join(map(repr, SOLVERS))})")
+    if not isinstance(solver, str) or solver not in SOLVERS:
+        raise ExportError(f"unknown solver {solver!r} (use {', '.join(map(repr, SOLVERS))})")
     causality = output_causalities(system, outputs)
     values = _parameter_values(system, params)
     try:

@@ -552,7 +552,8 @@ fmi2Status fmi2Terminate(fmi2Component comp)
                            | M_TERMINATED | M_ERROR);
     if (c->type == fmi2CoSimulation)
         log_call(c, "fmi2Terminate: %ld accepted steps, %ld rejected, %ld evaluations of f, "
-                 "%ld Jacobians", c->ode.n_accepted, c->ode.n_rejected, c->ode.n_rhs, c->ode.n_jac);
+                 "%ld Jacobians, %ld switches between DOP853 and BDF", c->ode.n_accepted,
+                 c->ode.n_rejected, c->ode.n_rhs, c->ode.n_jac, c->ode.n_switches);
     c->mode = M_TERMINATED;
     return fmi2OK;
 }
@@ -564,7 +565,8 @@ fmi2Status fmi2Reset(fmi2Component comp)
     if (!c) return fmi2Error;
     log_call(c, "fmi2Reset");
     set_defaults(c);
-    c->ode.n_accepted = c->ode.n_rejected = c->ode.n_rhs = c->ode.n_jac = 0;
+    c->ode.n_accepted = c->ode.n_rejected = c->ode.n_rhs = c->ode.n_jac = c->ode.n_switches = 0;
+    c->ode.stiff = c->ode.stiff_hits = c->ode.calm_hits = 0;
     return fmi2OK;
 }
 

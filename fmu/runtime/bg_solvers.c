@@ -8,7 +8,7 @@
 #include <float.h>
 #include <math.h>
 #include <string.h>
-#ifdef BDF_DEBUG
+#if defined(BDF_DEBUG) || defined(AUTO_DEBUG)
 #include <stdio.h>
 #endif
 
@@ -16,6 +16,14 @@
 /* where bg_ode_auto puts BDF's workspace: after the other methods' */
 #define AUTO_BDF_OFFSET(m) (27 * (m) + 2 * (m) * (m) + 8)
 #define BG_ODE_MAX_SOFT_RETRIES 40
+/* stiffness switching of bg_ode_auto (see bg_solvers.h) */
+#define AUTO_HLAMB 4.0        /* |h lambda| of DOP853 near its stability boundary (about 6; the
+                                 step controller oscillates there, from 4.9 to 6.9) */
+#define AUTO_STIFF_HITS 15    /* tests above it, with fewer than AUTO_CALM_RESET calm ones between */
+#define AUTO_CALM_RESET 6
+#define AUTO_BACK 0.5         /* BDF's h * rho below this: DOP853's limit is 12x larger */
+#define AUTO_BACK_HITS 10
+#define AUTO_BACK_MIN_STEPS 20
 
 size_t bg_ode_work_doubles(int n)
 {
@@ -33,6 +41,7 @@ const char *bg_ode_strerror(int code)
     case BG_ODE_TOO_MANY_STEPS: return "too many internal steps";
     case BG_ODE_SINGULAR: return "the Rosenbrock iteration matrix is singular";
     case BG_ODE_NONFINITE: return "the state derivatives are not finite (NaN or Inf)";
+    case BG_ODE_SWITCH: return "switch of method (internal)";
     default: return "unknown integrator error";
     }
 }
@@ -452,6 +461,36 @@ int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
         if (en <= 1.0) {
             soft = 0;
             s->n_accepted++;
+            if (s->stiff_detect && !defer) {
+                /* Hairer's stiffness test: y (the stage at c = 1) and xn at the same
+                 * time tn, k[11] = f(tn, y), k[12] = f(tn, xn) */
+                double num = 0.0, den = 0.0;
+                for (int i = 0; i < n; ++i) {
+                    double a = k[12][i] - k[11][i], b = xn[i] - y[i];
+                    num += a * a;
+                    den += b * b;
+                }
+#ifdef AUTO_DEBUG
+                fprintf(stderr, "t=%g h=%g hlamb=%g hits=%d calm=%d\n", tn, h, den > 0.0 ? h * sqrt(num / den) : -1.0, s->stiff_hits, s->calm_hits);
+#endif
+                if (den > 0.0 && h * sqrt(num / den) > AUTO_HLAMB) {
+                    s->calm_hits = 0;
+                    if (++s->stiff_hits >= AUTO_STIFF_HITS) {
+                        s->stiff_hits = 0;
+                        s->stiff = 1;
+                        if (s->stiff_detect == 2 && tn < t1) {
+                            /* BDF from tn on: hand back x(tn) */
+                            memcpy(x, xn, (size_t)n * sizeof(double));
+                            s->t_switch = tn;
+                            s->h = h;
+                            s->cont_valid = s->f0_valid = s->dense_valid = 0;
+                            return BG_ODE_SWITCH;
+                        }
+                    }
+                } else if (den > 0.0 && ++s->calm_hits >= AUTO_CALM_RESET) {
+                    s->stiff_hits = 0;
+                }
+            }
             double fac = en > 0.0 ? 0.9 * pow(en, -0.125) : 6.0;
             fac = fmin(6.0, fmax(0.333, fac));
             if (rejected) fac = fmin(fac, 1.0);
@@ -795,7 +834,7 @@ static double bdf_err_const(int k)
 }
 
 /* scalars of the BDF continuation, after the vectors (see bdf layout) */
-enum { BQ_TAG, BQ_ORDER, BQ_NEQUAL, BQ_H, BQ_CLU, BQ_LU, BQ_JAC, BQ_CRATE, BQ_NK, BQ_N };
+enum { BQ_TAG, BQ_ORDER, BQ_NEQUAL, BQ_H, BQ_CLU, BQ_LU, BQ_JAC, BQ_CRATE, BQ_NK, BQ_RHO, BQ_NSTEP, BQ_N };
 
 /* C(s, m) = s (s+1) ... (s+m-1) / m!: the Newton backward basis */
 static double bdf_basis(double s, int m)
@@ -983,6 +1022,36 @@ static int bdf_jacobian(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx, doub
     return all_finite(n * n, J) ? 0 : BG_ODE_RHS_SOFT;
 }
 
+/* An estimate of the spectral radius of J (row-major n x n): the growth
+ * ||J^m v||^(1/m) of power iteration from a fixed start vector (geometric
+ * mean over the last 12 of 24 products; v, w: n doubles each).  No
+ * evaluations of f; deterministic.  Non-normal J may give an overestimate
+ * (the transient growth), which keeps bg_ode_auto on BDF: the safe side. */
+static double spectral_radius(int n, const double *J, double *v, double *w)
+{
+    double nv = 0.0;
+    for (int i = 0; i < n; ++i) {
+        v[i] = 1.0 + 0.5 * sin(1.0 + 2.3 * i);  /* not orthogonal to much */
+        nv += v[i] * v[i];
+    }
+    nv = sqrt(nv);
+    for (int i = 0; i < n; ++i) v[i] /= nv;
+    double logsum = 0.0;
+    int used = 0;
+    for (int it = 0; it < 24; ++it) {
+        double nw = 0.0;
+        for (int i = 0; i < n; ++i) {
+            w[i] = dot(n, J + (size_t)i * n, v);
+            nw += w[i] * w[i];
+        }
+        nw = sqrt(nw);
+        if (!(nw > 0.0) || !isfinite(nw)) return isfinite(nw) ? 0.0 : HUGE_VAL;
+        if (it >= 12) { logsum += log(nw); ++used; }
+        for (int i = 0; i < n; ++i) v[i] = w[i] / nw;
+    }
+    return exp(logsum / used);
+}
+
 int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
                double t0, double t1, double *x)
 {
@@ -1064,6 +1133,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
         for (int j = 2; j < BDF_MAXK + 3; ++j) memset(D[j], 0, (size_t)n * sizeof(double));
         k = 1;
         n_equal = 0;
+        q[BQ_NSTEP] = 0.0;
     }
     q[BQ_TAG] = 0.0;  /* until the continuation is consistent again */
     s->cont_valid = s->f0_valid = s->dense_valid = 0;
@@ -1102,6 +1172,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
             rc = bdf_jacobian(s, f, jac, ctx, t, D[0], J, y, fv, dy);
             if (rc != 0) { rc = classify(s, rc, t, 1); return rc ? rc : BG_ODE_NONFINITE; }
             nk = bdf_kinematic(n, J, ksig, ka, kpos);
+            if (s->stiff_detect) q[BQ_RHO] = spectral_radius(n, J, y, dy);
 #ifdef BDF_DEBUG
             fprintf(stderr, "jacobian at t=%g: %d kinematic rows of %d\n", t, nk, n);
 #endif
@@ -1235,6 +1306,32 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
                 n_equal = 0;
             }
         }
+        if (s->stiff_detect) {
+            /* bg_ode_auto: still stiff at this step?  (see bg_solvers.h) */
+            q[BQ_NSTEP] += 1.0;
+            const double hn = done && h_free > h ? h_free : h;
+            if (q[BQ_NSTEP] >= AUTO_BACK_MIN_STEPS && hn * q[BQ_RHO] < AUTO_BACK) {
+                if (++s->calm_hits >= AUTO_BACK_HITS) {
+                    s->calm_hits = 0;
+                    s->stiff = 0;
+                    if (s->stiff_detect == 2 && !done) {
+                        /* DOP853 from t on: hand back x(t), keep the Jacobian */
+                        memcpy(x, D[0], (size_t)n * sizeof(double));
+                        s->t_switch = t;
+                        s->h = 0.0;
+                        q[BQ_CLU] = c_lu;
+                        q[BQ_LU] = lu_ok;
+                        q[BQ_JAC] = jac_ok;
+                        q[BQ_CRATE] = crate;
+                        q[BQ_NK] = nk;
+                        q[BQ_TAG] = BDF_TAG_J;
+                        return BG_ODE_SWITCH;
+                    }
+                }
+            } else {
+                s->calm_hits = 0;
+            }
+        }
         if (done) {
             /* a last step cut short to end on t1 (inputs that change at every
              * communication point): the next call starts from the step it
@@ -1273,22 +1370,45 @@ int bg_ode_auto(bg_ode *s, bg_ode_rhs f, void *ctx, double t0, double t1, double
     const size_t off = AUTO_BDF_OFFSET((size_t)n);
     double *q = s->work + off + 2 * (size_t)n * n + 19 * (size_t)n;  /* bg_ode_bdf's scalars */
     const int first = s->n_accepted == 0 && s->n_rejected == 0;
-    if (!first && !s->cont_valid && !s->f0_valid) {
-        /* something changed at t0 (the inputs, most likely, at every step: a
-         * sampled controller): one-step DOP853 for this call; BDF's Jacobian
-         * is kept, its history is not */
-        if (q[BQ_TAG] == BDF_TAG) q[BQ_TAG] = BDF_TAG_J;
-        return bg_ode_dop853(s, f, ctx, t0, t1, x);
+    if (first) {
+        s->stiff = s->stiff_hits = s->calm_hits = 0;
+        s->auto_method = BG_ODE_DOP853;
     }
-    if (q[BQ_TAG] != BDF_TAG && s->cont_valid && !first) {
-        /* DOP853 ran the last call and nothing changed since: BDF from here
-         * (a fresh history at t0, the kept Jacobian) */
-        s->cont_valid = 0;
-        s->f0_valid = 0;
+    /* something changed at t0 (the inputs, most likely, at every step: a
+     * sampled controller): one-step DOP853 for this call, without switching */
+    const int changed = !first && !s->cont_valid && !s->f0_valid;
+    int method = changed ? BG_ODE_DOP853 : s->stiff ? BG_ODE_BDF : BG_ODE_DOP853;
+    if (method != s->auto_method) {
+        /* the continuation belongs to the other method: a fresh start at t0 */
+        s->cont_valid = s->f0_valid = 0;
+        if (!changed) {
+            s->h = 0.0;
+            s->n_switches++;
+        }
     }
-    double *w = s->work;
-    s->work = w + off;
-    int rc = bg_ode_bdf(s, f, NULL, ctx, t0, t1, x);
-    s->work = w;
-    return rc;
+    double t = t0;
+    for (int guard = 0;; ++guard) {
+        int rc;
+        s->auto_method = method;
+        s->stiff_detect = changed || guard > 50 ? 1 : 2;  /* no ping-pong within one call */
+        if (method == BG_ODE_DOP853) {
+            /* BDF's Jacobian is kept, its history is not */
+            if (q[BQ_TAG] == BDF_TAG) q[BQ_TAG] = BDF_TAG_J;
+            rc = bg_ode_dop853(s, f, ctx, t, t1, x);
+        } else {
+            double *w = s->work;
+            s->work = w + off;
+            rc = bg_ode_bdf(s, f, NULL, ctx, t, t1, x);
+            s->work = w;
+        }
+        s->stiff_detect = 0;
+        if (rc != BG_ODE_SWITCH) return rc;
+        /* the test asked for the other method at t_switch (x = x(t_switch)) */
+        s->n_switches++;
+        s->stiff_hits = s->calm_hits = 0;
+        t = s->t_switch;
+        method = method == BG_ODE_DOP853 ? BG_ODE_BDF : BG_ODE_DOP853;
+        s->cont_valid = s->f0_valid = 0;
+        s->h = 0.0;
+    }
 }

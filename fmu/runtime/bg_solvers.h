@@ -94,7 +94,19 @@ typedef struct {
     int cont_valid;      /* in/out                                           */
     int dense_valid;     /* out: the dense output of the last step is kept   */
     double t_a, t_prev, h_a;  /* out: the continuation's point, last step  */
+    /* stiffness detection (bg_ode_auto; zero-initialise, reset with the
+       statistics).  stiff_detect: 0 off, 1 test only, 2 test and return
+       BG_ODE_SWITCH at an accepted interior point t_switch (x holds x(t_switch)). */
+    int stiff_detect;    /* in                                               */
+    int stiff;           /* in/out: the model was found stiff (BDF's regime) */
+    int stiff_hits, calm_hits;  /* consecutive test outcomes                 */
+    long n_switches;     /* statistics: method switches of bg_ode_auto       */
+    int auto_method;     /* the method bg_ode_auto ran last (BG_ODE_*)       */
+    double t_switch;     /* out                                              */
 } bg_ode;
+
+/* Internal: the stiffness test asks for the other method (see stiff_detect). */
+#define BG_ODE_SWITCH 99
 
 size_t bg_ode_work_doubles(int n);
 
@@ -116,11 +128,24 @@ int bg_ode_rodas4(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
 int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
                double t0, double t1, double *x);
 
-/* BDF (bg_ode_bdf, forward-difference Jacobian) while nothing changes
- * between calls, DOP853 for a call that starts after a change (cont_valid
- * and f0_valid clear: new inputs at every communication point, a sampled
- * controller), which a multistep method handles badly.  Keeps both
- * workspaces (bg_ode_work_doubles is sized for it). */
+/* Automatic stiffness switching (LSODA-like, own rules):
+ *  - DOP853 first.  On DOP853's accepted steps, Hairer's test: with the
+ *    stage at c = 1 (y12, f12) and the new point (x1, f(x1)),
+ *    |h lambda| ~ h ||f(x1) - f12|| / ||x1 - y12||; above 4 (DOP853's
+ *    stability boundary is about 6, where a stability-bound step controller
+ *    oscillates between about 4.9 and 6.9) on 15 tests without 6 calm ones
+ *    in between, the model is stiff: BDF from that point.
+ *  - On BDF: rho ~ the spectral radius of each new Jacobian (power
+ *    iteration, no evaluations of f).  When BDF's next step h satisfies
+ *    h rho < 0.5 (DOP853's stability limit would allow a step 12 times
+ *    larger) on 10 consecutive steps, at least 20 steps after the switch,
+ *    the model is no longer stiff: DOP853 from that point.
+ *  - A call that starts after a change (cont_valid and f0_valid clear: new
+ *    inputs at every communication point, a sampled controller) runs DOP853
+ *    whatever the regime (a multistep method restarts badly); the test
+ *    still runs, and the next call with held inputs uses the regime's method.
+ * Switches are counted in n_switches.  Keeps both workspaces
+ * (bg_ode_work_doubles is sized for it). */
 int bg_ode_auto(bg_ode *s, bg_ode_rhs f, void *ctx, double t0, double t1, double *x);
 
 /* Human-readable text of a BG_ODE_* code. */
