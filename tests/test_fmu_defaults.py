@@ -133,3 +133,67 @@ def test_equations_latex_and_json_mark_der_u():
     assert by_name["der(u)"]["derived"] is True
     assert by_name["der(u)"]["derivative_of"] == "u"
     assert DERIVED in by_name["der(u)"]["description"]
+
+
+# ---------------------------------------------------------------- solver choice at export
+
+@pytest.mark.parametrize("name, code", [("dopri5", 0), ("rodas4", 1), ("dop853", 2), ("bdf", 3), ("auto", 4)])
+def test_export_solver_name_is_the_start_value_of_solver(name, code):
+    """export_fmu(solver=...) -> the start value of ``_solver`` in modelDescription.xml
+    (codes of fmu/runtime/bg_solvers.h: BG_ODE_DOPRI5 0 ... BG_ODE_AUTO 4)."""
+    from bondgraph.export.description import render_model_description
+    from bondgraph.export.system import fmu_description
+
+    system = compile_model(load_model(MOTOR))
+    from dataclasses import replace
+
+    desc = replace(fmu_description(system, solver=name), guid="{00000000-0000-0000-0000-000000000000}")
+    root = ET.fromstring(render_model_description(desc))
+    (var,) = [v for v in root.iter("ScalarVariable") if v.get("name") == "_solver"]
+    assert int(var.find("Integer").get("start")) == code
+
+
+@pytest.mark.parametrize("bad", ["lsoda", "BDF", 3, True])
+def test_export_unknown_solver_is_a_clear_error(bad):
+    from bondgraph.export.system import fmu_description
+
+    system = compile_model(load_model(MOTOR))
+    with pytest.raises(ExportError) as exc:
+        fmu_description(system, solver=bad)
+    text = str(exc.value)
+    assert "unknown solver" in text and "'bdf'" in text and "'auto'" in text
+
+
+def test_check_description_rejects_solver_codes_out_of_range():
+    from dataclasses import replace
+
+    from bondgraph.export.description import check_description
+    from bondgraph.export.system import fmu_description
+
+    desc = fmu_description(compile_model(load_model(MOTOR)), solver="auto")
+    check_description(desc)  # 4 is valid
+    for bad in (5, -1, True):
+        with pytest.raises(ExportError, match=r"solver must be 0 .* 4 \(auto\)"):
+            check_description(replace(desc, solver=replace(desc.solver, solver=bad)))
+
+
+def test_cli_cs_solver_bad_value_is_an_error_without_traceback(tmp_path, capsys):
+    try:
+        code = cli_main(["export-fmu", str(MOTOR), "-o", str(tmp_path / "m.fmu"), "--cs-solver", "lsoda"])
+    except SystemExit as exc:  # argparse's exit
+        code = exc.code
+    assert code not in (0, None)
+    assert not (tmp_path / "m.fmu").exists()
+    err = capsys.readouterr().err
+    assert "--cs-solver" in err and "'auto'" in err and "Traceback" not in err
+
+
+def test_cli_cs_solver_auto_round_trips(tmp_path):
+    if shutil.which("gcc") is None:
+        pytest.skip("gcc is needed to build FMUs")
+    out = tmp_path / "m.fmu"
+    assert cli_main(["export-fmu", str(MOTOR), "-o", str(out), "--fmi-type", "cs", "--cs-solver", "auto"]) == 0
+    with zipfile.ZipFile(out) as zf:
+        root = ET.fromstring(zf.read("modelDescription.xml"))
+    (var,) = [v for v in root.iter("ScalarVariable") if v.get("name") == "_solver"]
+    assert var.find("Integer").get("start") == "4"

@@ -10,7 +10,8 @@ Run:  python tests/benchmarks/bench_fmu.py [--repeat N]
   loading the binary to check it, zipping), best of N.
 * Simulation speed with FMPy, in simulated seconds per wall-clock second:
   Model Exchange (FMPy's CVode, rtol 1e-6) and Co-Simulation (the embedded
-  Dormand-Prince 5(4), DOP853 and RODAS4 at rtol 1e-6, atol 1e-9), output every 1 ms.
+  Dormand-Prince 5(4), DOP853, RODAS4, BDF, auto and the export default
+  ``_solver`` at rtol 1e-6, atol 1e-9), output every 1 ms.
   The DC motor gets U = 12 V for 1 s; the finger gets constant joint torques
   (2, 1, 0.5, 0.2 mN m) from rest for 0.2 s.  The wall time includes FMPy's
   extraction and instantiation (about 10 ms), as an importer sees it.
@@ -309,7 +310,9 @@ SETTINGS = {
     "dop853-1e-6": ("CS DOP853, rtol 1e-6", {"_solver": 2, "_rtol": 1e-6}),
     "dopri5-1e-6": ("CS dopri5, rtol 1e-6", {"_solver": 0, "_rtol": 1e-6}),
     "bdf": ("CS BDF, default tol", {"_solver": 3}),
-    "auto": ("CS BDF/DOP853, default tol", {"_solver": 4}),
+    "auto": ("CS auto (DOP853/BDF by stiffness), default tol", {"_solver": 4}),
+    "auto-1e-6": ("CS auto, rtol 1e-6", {"_solver": 4, "_rtol": 1e-6}),
+    "bdf-1e-6": ("CS BDF, rtol 1e-6", {"_solver": 3, "_rtol": 1e-6}),
 }
 
 
@@ -527,7 +530,13 @@ def main() -> None:
                               ("CS DOP853", dict(fmi_type="CoSimulation",
                                                  start_values={"_solver": 2, "_rtol": 1e-6, "_atol": 1e-9})),
                               ("CS RODAS4", dict(fmi_type="CoSimulation",
-                                                 start_values={"_solver": 1, "_rtol": 1e-6, "_atol": 1e-9}))):
+                                                 start_values={"_solver": 1, "_rtol": 1e-6, "_atol": 1e-9})),
+                              ("CS BDF", dict(fmi_type="CoSimulation",
+                                              start_values={"_solver": 3, "_rtol": 1e-6, "_atol": 1e-9})),
+                              ("CS auto", dict(fmi_type="CoSimulation",
+                                               start_values={"_solver": 4, "_rtol": 1e-6, "_atol": 1e-9})),
+                              ("CS default", dict(fmi_type="CoSimulation",
+                                                  start_values={"_rtol": 1e-6, "_atol": 1e-9}))):
                 wall, _ = best(lambda: simulate_fmu(str(path), **common, **kw), args.repeat)
                 speeds[label] = stop / wall
             rows.append((name, len(system.states), export_s, speeds))
