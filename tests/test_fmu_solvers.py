@@ -38,7 +38,10 @@ class Ode(ctypes.Structure):
                 ("overshoot", ctypes.c_int), ("t_end", ctypes.c_double), ("cont_valid", ctypes.c_int),
                 ("dense_valid", ctypes.c_int), ("t_a", ctypes.c_double), ("t_prev", ctypes.c_double),
                 ("h_a", ctypes.c_double), ("stiff_detect", ctypes.c_int), ("stiff", ctypes.c_int),
-                ("stiff_hits", ctypes.c_int), ("calm_hits", ctypes.c_int), ("n_switches", ctypes.c_long),
+                ("stiff_hits", ctypes.c_int), ("calm_hits", ctypes.c_int), ("warm_hits", ctypes.c_int),
+                ("cool_hits", ctypes.c_int), ("trial", ctypes.c_int), ("trial_wait", ctypes.c_long),
+                ("win_rhs", ctypes.c_long), ("win_t", ctypes.c_double), ("cost_dop", ctypes.c_double),
+                ("n_switches", ctypes.c_long),
                 ("auto_method", ctypes.c_int), ("t_switch", ctypes.c_double)]
 
 

@@ -566,7 +566,7 @@ fmi2Status fmi2Reset(fmi2Component comp)
     log_call(c, "fmi2Reset");
     set_defaults(c);
     c->ode.n_accepted = c->ode.n_rejected = c->ode.n_rhs = c->ode.n_jac = c->ode.n_switches = 0;
-    c->ode.stiff = c->ode.stiff_hits = c->ode.calm_hits = 0;
+    c->ode.stiff = c->ode.stiff_hits = c->ode.calm_hits = c->ode.warm_hits = c->ode.cool_hits = c->ode.trial = 0;
     return fmi2OK;
 }
 

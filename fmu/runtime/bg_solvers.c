@@ -21,8 +21,11 @@
                                  step controller oscillates there, from 4.9 to 6.9) */
 #define AUTO_STIFF_HITS 15    /* tests above it, with fewer than AUTO_CALM_RESET calm ones between */
 #define AUTO_CALM_RESET 6
+#define AUTO_WARM 1.0         /* |h lambda| above this on trial_wait tests: try BDF */
+#define AUTO_TRIAL_WAIT 20    /* the first trial_wait; x4 after a trial that lost */
+#define AUTO_TRIAL_STEPS 40   /* BDF steps of a trial before the costs are compared */
 #define AUTO_BACK 0.5         /* BDF's h * rho below this: DOP853's limit is 12x larger */
-#define AUTO_BACK_HITS 10
+#define AUTO_BACK_HITS 40
 #define AUTO_BACK_MIN_STEPS 20
 
 size_t bg_ode_work_doubles(int n)
@@ -470,25 +473,42 @@ int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
                     num += a * a;
                     den += b * b;
                 }
-#ifdef AUTO_DEBUG
-                fprintf(stderr, "t=%g h=%g hlamb=%g hits=%d calm=%d\n", tn, h, den > 0.0 ? h * sqrt(num / den) : -1.0, s->stiff_hits, s->calm_hits);
-#endif
-                if (den > 0.0 && h * sqrt(num / den) > AUTO_HLAMB) {
+                const double hl = den > 0.0 ? h * sqrt(num / den) : 0.0;
+                int go = 0;
+                if (den > 0.0 && hl > AUTO_WARM) {
+                    s->cool_hits = 0;
+                    if (++s->warm_hits >= s->trial_wait && s->stiff_detect == 2 && tn < t1) {
+                        /* a long run of steps that the stiff modes keep short (but not at
+                         * the stability boundary: accuracy-bound there): try BDF, keep
+                         * it if it costs fewer evaluations per second than DOP853 did */
+                        go = 1;
+                        s->trial = 1;
+                    }
+                } else if (den > 0.0 && ++s->cool_hits >= AUTO_CALM_RESET) {
+                    s->warm_hits = 0;
+                }
+                if (den > 0.0 && hl > AUTO_HLAMB) {
                     s->calm_hits = 0;
                     if (++s->stiff_hits >= AUTO_STIFF_HITS) {
                         s->stiff_hits = 0;
                         s->stiff = 1;
-                        if (s->stiff_detect == 2 && tn < t1) {
-                            /* BDF from tn on: hand back x(tn) */
-                            memcpy(x, xn, (size_t)n * sizeof(double));
-                            s->t_switch = tn;
-                            s->h = h;
-                            s->cont_valid = s->f0_valid = s->dense_valid = 0;
-                            return BG_ODE_SWITCH;
-                        }
+#ifdef AUTO_DEBUG
+                        fprintf(stderr, "strong stiff t=%g hl %g\n", tn, hl);
+#endif
+                        s->trial = 0;
+                        go = s->stiff_detect == 2 && tn < t1;
                     }
                 } else if (den > 0.0 && ++s->calm_hits >= AUTO_CALM_RESET) {
                     s->stiff_hits = 0;
+                }
+                if (go) {
+                    /* BDF from tn on: hand back x(tn) */
+                    s->stiff = 1;
+                    memcpy(x, xn, (size_t)n * sizeof(double));
+                    s->t_switch = tn;
+                    s->h = h;
+                    s->cont_valid = s->f0_valid = s->dense_valid = 0;
+                    return BG_ODE_SWITCH;
                 }
             }
             double fac = en > 0.0 ? 0.9 * pow(en, -0.125) : 6.0;
@@ -1310,8 +1330,25 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
             /* bg_ode_auto: still stiff at this step?  (see bg_solvers.h) */
             q[BQ_NSTEP] += 1.0;
             const double hn = done && h_free > h ? h_free : h;
-            if (q[BQ_NSTEP] >= AUTO_BACK_MIN_STEPS && hn * q[BQ_RHO] < AUTO_BACK) {
-                if (++s->calm_hits >= AUTO_BACK_HITS) {
+            int lost = 0;
+            if (s->trial && q[BQ_NSTEP] >= AUTO_TRIAL_STEPS && t > s->win_t) {
+                /* the trial's verdict: evaluations per simulated second */
+                const double cost = (double)(s->n_rhs - s->win_rhs) / (t - s->win_t);
+                s->trial = 0;
+#ifdef AUTO_DEBUG
+                fprintf(stderr, "trial verdict t=%g: BDF %g / s, DOP853 %g / s\n", t, cost, s->cost_dop);
+#endif
+                if (cost >= s->cost_dop) {
+                    lost = 1;
+                    s->trial_wait *= 4;
+                    s->calm_hits = AUTO_BACK_HITS;
+                }
+            }
+            if (lost || (q[BQ_NSTEP] >= AUTO_BACK_MIN_STEPS && hn * q[BQ_RHO] < AUTO_BACK)) {
+                if (lost || ++s->calm_hits >= AUTO_BACK_HITS) {
+#ifdef AUTO_DEBUG
+                    fprintf(stderr, "BDF back t=%g: lost %d h %g rho %g done %d\n", t, lost, hn, q[BQ_RHO], done);
+#endif
                     s->calm_hits = 0;
                     s->stiff = 0;
                     if (s->stiff_detect == 2 && !done) {
@@ -1363,6 +1400,17 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
 /* ----------------------------------------------------------------------
  * BDF while the inputs are held, DOP853 in a call that follows a change
  * ---------------------------------------------------------------------- */
+/* A new window of `method` from t: DOP853's cost over its window so far is
+ * kept when BDF takes over (what a trial of BDF is compared with). */
+static void auto_window(bg_ode *s, double t, int method)
+{
+    if (method == BG_ODE_BDF)
+        s->cost_dop = t > s->win_t ? (double)(s->n_rhs - s->win_rhs) / (t - s->win_t) : HUGE_VAL;
+    s->win_t = t;
+    s->win_rhs = s->n_rhs;
+    s->stiff_hits = s->calm_hits = s->warm_hits = s->cool_hits = 0;
+}
+
 int bg_ode_auto(bg_ode *s, bg_ode_rhs f, void *ctx, double t0, double t1, double *x)
 {
     const int n = s->n;
@@ -1371,8 +1419,11 @@ int bg_ode_auto(bg_ode *s, bg_ode_rhs f, void *ctx, double t0, double t1, double
     double *q = s->work + off + 2 * (size_t)n * n + 19 * (size_t)n;  /* bg_ode_bdf's scalars */
     const int first = s->n_accepted == 0 && s->n_rejected == 0;
     if (first) {
-        s->stiff = s->stiff_hits = s->calm_hits = 0;
+        s->stiff = s->stiff_hits = s->calm_hits = s->warm_hits = s->cool_hits = s->trial = 0;
+        s->trial_wait = AUTO_TRIAL_WAIT;
         s->auto_method = BG_ODE_DOP853;
+        s->win_t = t0;
+        s->win_rhs = s->n_rhs;
     }
     /* something changed at t0 (the inputs, most likely, at every step: a
      * sampled controller): one-step DOP853 for this call, without switching */
@@ -1384,6 +1435,7 @@ int bg_ode_auto(bg_ode *s, bg_ode_rhs f, void *ctx, double t0, double t1, double
         if (!changed) {
             s->h = 0.0;
             s->n_switches++;
+            auto_window(s, t0, method);
         }
     }
     double t = t0;
@@ -1404,10 +1456,14 @@ int bg_ode_auto(bg_ode *s, bg_ode_rhs f, void *ctx, double t0, double t1, double
         s->stiff_detect = 0;
         if (rc != BG_ODE_SWITCH) return rc;
         /* the test asked for the other method at t_switch (x = x(t_switch)) */
+#ifdef AUTO_DEBUG
+        fprintf(stderr, "switch at t=%g from %d: trial %d cost_dop %g rhs %ld win %g/%ld wait %ld\n", s->t_switch, method, s->trial, s->cost_dop, s->n_rhs, s->win_t, s->win_rhs, s->trial_wait);
+#endif
         s->n_switches++;
         s->stiff_hits = s->calm_hits = 0;
         t = s->t_switch;
         method = method == BG_ODE_DOP853 ? BG_ODE_BDF : BG_ODE_DOP853;
+        auto_window(s, t, method);
         s->cont_valid = s->f0_valid = 0;
         s->h = 0.0;
     }

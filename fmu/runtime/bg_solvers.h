@@ -100,6 +100,9 @@ typedef struct {
     int stiff_detect;    /* in                                               */
     int stiff;           /* in/out: the model was found stiff (BDF's regime) */
     int stiff_hits, calm_hits;  /* consecutive test outcomes                 */
+    int warm_hits, cool_hits, trial;  /* the trial of BDF (see bg_ode_auto)  */
+    long trial_wait, win_rhs;
+    double win_t, cost_dop;
     long n_switches;     /* statistics: method switches of bg_ode_auto       */
     int auto_method;     /* the method bg_ode_auto ran last (BG_ODE_*)       */
     double t_switch;     /* out                                              */
@@ -135,10 +138,16 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
  *    stability boundary is about 6, where a stability-bound step controller
  *    oscillates between about 4.9 and 6.9) on 15 tests without 6 calm ones
  *    in between, the model is stiff: BDF from that point.
+ *  - A trial: the same estimate above 1 on 20 tests (x4 after each trial
+ *    that lost) without 6 below in between: the stiff modes keep DOP853's
+ *    steps short, though accuracy-bound and not at the boundary (the robots
+ *    under PD control).  BDF from there; after 40 BDF steps its evaluations
+ *    per simulated second (the Jacobian and start-up included) are compared
+ *    with DOP853's over its last stretch: BDF stays if it is cheaper.
  *  - On BDF: rho ~ the spectral radius of each new Jacobian (power
  *    iteration, no evaluations of f).  When BDF's next step h satisfies
  *    h rho < 0.5 (DOP853's stability limit would allow a step 12 times
- *    larger) on 10 consecutive steps, at least 20 steps after the switch,
+ *    larger) on 40 consecutive steps, at least 20 steps after the switch,
  *    the model is no longer stiff: DOP853 from that point.
  *  - A call that starts after a change (cont_valid and f0_valid clear: new
  *    inputs at every communication point, a sampled controller) runs DOP853
