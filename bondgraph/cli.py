@@ -1103,8 +1103,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--force", action="store_true", help="replace OUT.fmu if it exists already")
     p.add_argument("--cs-solver", choices=("dopri5", "rodas4", "dop853", "bdf", "auto"),
                    help="default embedded Co-Simulation solver: Dormand-Prince 5(4), stiff RODAS4, DOP853 "
-                        "(order 8; the default at the default tolerance 1e-8), stiff BDF, or auto "
-                        "(DOP853, switching to BDF while a run-time test finds the model stiff)")
+                        "(order 8), stiff BDF, or auto (DOP853, switching to BDF while a run-time test "
+                        "finds the model stiff; the default below tolerance 1e-7, so at the default 1e-8; "
+                        "above it dopri5)")
     p.add_argument("--rtol", type=_number_option("--rtol", low=RTOL_MIN, low_open=False, high=1.0),
                    metavar="R", help="default relative tolerance of the CS solver, 2.2e-14 <= R < 1")
     p.add_argument("--atol", type=_number_option("--atol", low=0.0), metavar="A",

@@ -197,3 +197,15 @@ def test_cli_cs_solver_auto_round_trips(tmp_path):
         root = ET.fromstring(zf.read("modelDescription.xml"))
     (var,) = [v for v in root.iter("ScalarVariable") if v.get("name") == "_solver"]
     assert var.find("Integer").get("start") == "4"
+
+
+def test_export_default_solver_is_auto_at_tight_tolerance_else_dopri5():
+    """The export default (docs/benchmarks.md, "FMU solver default (third session)"):
+    "auto" (4) below DOP853_BELOW = 1e-7, where it takes DOP853's steps on non-stiff models
+    and BDF's on stiff ones; Dormand-Prince 5(4) (0) at looser tolerances."""
+    from bondgraph.export.system import fmu_description
+
+    system = compile_model(load_model(MOTOR))
+    assert fmu_description(system).solver.solver == 4  # DefaultExperiment tolerance 1e-8
+    assert fmu_description(system, tolerance=1e-6).solver.solver == 0
+    assert fmu_description(system, tolerance=None, rtol=1e-9).solver.solver == 4

@@ -67,7 +67,8 @@ __all__ = [
 SOLVERS = {"dopri5": SOLVER_DORMAND_PRINCE, "rodas4": SOLVER_ROSENBROCK, "dop853": SOLVER_DOP853,
            "bdf": SOLVER_BDF, "auto": SOLVER_AUTO}
 
-#: Default Co-Simulation solver: DOP853 when the tolerance an importer will use
+#: Default Co-Simulation solver: ``"auto"`` (DOP853, switched to BDF while a
+#: run-time test finds the model stiff) when the tolerance an importer will use
 #: (the ``DefaultExperiment`` tolerance, else ``rtol``) is below this, else dopri5.
 DOP853_BELOW = 1e-7
 
@@ -491,8 +492,9 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
         ``modelName`` of the FMU (default ``system.name``); the model
         identifier is made from it.
     solver, rtol, atol, max_step
-        Defaults of the Co-Simulation solver (``"dopri5"``, ``"rodas4"`` or ``"dop853"``;
-        default: ``"dop853"`` when ``tolerance`` (else ``rtol``) is below :data:`DOP853_BELOW`),
+        Defaults of the Co-Simulation solver (``"dopri5"``, ``"rodas4"``, ``"dop853"``,
+        ``"bdf"`` or ``"auto"``; default: ``"auto"`` when ``tolerance`` (else ``rtol``) is
+        below :data:`DOP853_BELOW`, else ``"dopri5"``),
         all tunable in the FMU.
     nominals : mapping, optional
         Nominal values by state name (or element name) replacing the
@@ -518,9 +520,12 @@ def fmu_description(system: EquationSystem, *, params: Mapping[str, float] | Non
         nominals, or an invalid default experiment.
     """
     experiment = default_experiment(tolerance=tolerance, stop_time=stop_time, step_size=step_size)
-    if solver is None:  # DOP853 pays off at tight tolerances (docs/fmu.md, "Co-Simulation solvers")
+    if solver is None:
+        # DOP853 pays off at tight tolerances, and "auto" is DOP853 (the same steps)
+        # until it finds the model stiff (docs/fmu.md, "Co-Simulation solvers";
+        # docs/benchmarks.md, "FMU solver default (third session)")
         tight = (tolerance if tolerance is not None else rtol) < DOP853_BELOW
-        solver = "dop853" if tight else "dopri5"
+        solver = "auto" if tight else "dopri5"
     if not isinstance(solver, str) or solver not in SOLVERS:
         raise ExportError(f"unknown solver {solver!r} (use {', '.join(map(repr, SOLVERS))})")
     causality = output_causalities(system, outputs)
@@ -638,9 +643,12 @@ def export_fmu(system: EquationSystem, out_path: str | os.PathLike, *, fmi_type:
         Called with a short message before each slow step.
     solver, rtol, atol, max_step
         Defaults of the embedded Co-Simulation solver: ``"dopri5"``
-        (Dormand-Prince 5(4)), ``"rodas4"`` (stiff Rosenbrock) or ``"dop853"``
-        (Dormand-Prince 8(5,3)); default ``"dop853"`` when ``tolerance`` (else
-        ``rtol``) is below :data:`DOP853_BELOW` (1e-7), else ``"dopri5"``.
+        (Dormand-Prince 5(4)), ``"rodas4"`` (stiff Rosenbrock), ``"dop853"``
+        (Dormand-Prince 8(5,3)), ``"bdf"`` (variable-order BDF, stiff) or
+        ``"auto"`` (DOP853, switching to BDF while a run-time stiffness test
+        finds the model stiff, back when it is not); default ``"auto"`` when
+        ``tolerance`` (else ``rtol``) is below :data:`DOP853_BELOW` (1e-7), else
+        ``"dopri5"``.
     model_name : str, optional
         ``modelName`` (default ``system.name``).
     sources : bool
