@@ -22,7 +22,7 @@
 #define AUTO_STIFF_HITS 15    /* tests above it, with fewer than AUTO_CALM_RESET calm ones between */
 #define AUTO_CALM_RESET 6
 #define AUTO_WARM 1.0         /* |h lambda| above this on trial_wait tests: try BDF */
-#define AUTO_TRIAL_WAIT 20    /* the first trial_wait; x4 after a trial that lost */
+#define AUTO_TRIAL_WAIT 20    /* the first trial_wait; x4 after each return to DOP853 */
 #define AUTO_TRIAL_STEPS 40   /* BDF steps of a trial before the costs are compared */
 #define AUTO_BACK 0.5         /* BDF's h * rho below this: DOP853's limit is 12x larger */
 #define AUTO_BACK_HITS 40
@@ -1340,12 +1340,14 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
 #endif
                 if (cost >= s->cost_dop) {
                     lost = 1;
-                    s->trial_wait *= 4;
                     s->calm_hits = AUTO_BACK_HITS;
                 }
             }
             if (lost || (q[BQ_NSTEP] >= AUTO_BACK_MIN_STEPS && hn * q[BQ_RHO] < AUTO_BACK)) {
                 if (lost || ++s->calm_hits >= AUTO_BACK_HITS) {
+                    /* every return to DOP853 makes the next trial 4 times rarer:
+                     * no ping-pong on models at the edge (fast but not stiff) */
+                    if (s->trial_wait < 100000000L) s->trial_wait *= 4;
 #ifdef AUTO_DEBUG
                     fprintf(stderr, "BDF back t=%g: lost %d h %g rho %g done %d\n", t, lost, hn, q[BQ_RHO], done);
 #endif

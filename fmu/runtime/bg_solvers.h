@@ -138,8 +138,8 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
  *    stability boundary is about 6, where a stability-bound step controller
  *    oscillates between about 4.9 and 6.9) on 15 tests without 6 calm ones
  *    in between, the model is stiff: BDF from that point.
- *  - A trial: the same estimate above 1 on 20 tests (x4 after each trial
- *    that lost) without 6 below in between: the stiff modes keep DOP853's
+ *  - A trial: the same estimate above 1 on 20 tests (x4 after each return
+ *    to DOP853) without 6 below in between: the stiff modes keep DOP853's
  *    steps short, though accuracy-bound and not at the boundary (the robots
  *    under PD control).  BDF from there; after 40 BDF steps its evaluations
  *    per simulated second (the Jacobian and start-up included) are compared
