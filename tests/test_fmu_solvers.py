@@ -390,3 +390,38 @@ def test_auto_after_input_change_runs_dop853_then_bdf(lib):
     x = s.run_explicit("bg_ode_auto", 1.001, 2.0, x)
     assert s.s.auto_method == 3 and s.s.stiff == 1  # held: BDF again
     assert abs(x[0] - 0.5) < 1e-7
+
+
+def test_auto_no_ping_pong_on_fast_oscillator(lib):
+    """x'' + 2 zeta w x' + w^2 x = sin(3 t), w = 7000 rad/s, zeta = 0.01: fast but not
+    stiff while the free oscillation lasts (eigenvalues near the imaginary axis).  Auto
+    tries BDF, which cannot keep a large step there, and returns; each return makes the
+    next switch 4x rarer (without that: 41 switches).  At most 10 switches, evaluations
+    within 5 % of DOP853's, against the exact solution
+    x = e^{At} (x0 - c) + a sin 3t + c cos 3t, c = -3 (A^2 + 9 I)^-1 b, a = A c / 3."""
+    w, z = 7000.0, 0.01
+    A = np.array([[0.0, 1.0], [-w * w, -2 * z * w]])
+    b = np.array([0.0, 1.0])
+    x0 = np.array([1.0, 0.0])
+    runs = {}
+    for name in ("bg_ode_auto", "bg_ode_dop853"):
+        s = Solver(lib, 2, lambda t, x: A @ x + b * np.sin(3.0 * t), rtol=1e-6, atol=1e-9,
+                   overshoot=True)
+        x = x0.copy()
+        ts = np.linspace(0.0, 1.0, 101)
+        for k, (t0, t1) in enumerate(zip(ts[:-1], ts[1:])):
+            x = s.run_explicit(name, t0, t1, x)
+            if k == 4:
+                x5 = x.copy()  # t = 0.05: the free oscillation still e^-3.5 of its start
+        runs[name] = (s, x5)
+    sa, xa = runs["bg_ode_auto"]
+    sd, _ = runs["bg_ode_dop853"]
+    I2 = np.eye(2)
+    c = -3.0 * np.linalg.solve(A + 3j * I2, np.linalg.solve(A - 3j * I2, b)).real
+    a = A @ c / 3.0
+    T = 0.05
+    exact = expm(T * A) @ (x0 - c) + a * np.sin(3.0 * T) + c * np.cos(3.0 * T)
+    # |q| <= 1; stated: 1e-4 after 56 periods at rtol 1e-6 (phase error accumulated)
+    assert abs(xa[0] - exact[0]) < 1e-4
+    assert sa.s.n_switches <= 10
+    assert abs(sa.s.n_rhs - sd.s.n_rhs) <= 0.05 * sd.s.n_rhs

@@ -489,7 +489,8 @@ int bg_ode_dop853(bg_ode *s, bg_ode_rhs f, void *ctx,
                 }
                 if (den > 0.0 && hl > AUTO_HLAMB) {
                     s->calm_hits = 0;
-                    if (++s->stiff_hits >= AUTO_STIFF_HITS) {
+                    /* 15 tests, x4 after each return to DOP853 (as trial_wait) */
+                    if (++s->stiff_hits >= AUTO_STIFF_HITS * (s->trial_wait / AUTO_TRIAL_WAIT)) {
                         s->stiff_hits = 0;
                         s->stiff = 1;
 #ifdef AUTO_DEBUG
