@@ -136,8 +136,9 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
  *    stage at c = 1 (y12, f12) and the new point (x1, f(x1)),
  *    |h lambda| ~ h ||f(x1) - f12|| / ||x1 - y12||; above 4 (DOP853's
  *    stability boundary is about 6, where a stability-bound step controller
- *    oscillates between about 4.9 and 6.9) on 15 tests without 6 calm ones
- *    in between, the model is stiff: BDF from that point.
+ *    oscillates between about 4.9 and 6.9) on 15 tests (x4 after each
+ *    return to DOP853, like the trial's 20) without 6 calm ones in between,
+ *    the model is stiff: BDF from that point.
  *  - A trial: the same estimate above 1 on 20 tests (x4 after each return
  *    to DOP853) without 6 below in between: the stiff modes keep DOP853's
  *    steps short, though accuracy-bound and not at the boundary (the robots
