@@ -1421,7 +1421,7 @@ int bg_ode_auto(bg_ode *s, bg_ode_rhs f, void *ctx, double t0, double t1, double
     const size_t off = AUTO_BDF_OFFSET((size_t)n);
     double *q = s->work + off + 2 * (size_t)n * n + 19 * (size_t)n;  /* bg_ode_bdf's scalars */
     const int first = s->n_accepted == 0 && s->n_rejected == 0;
-    if (first) {
+    if (first || s->trial_wait <= 0) {  /* (<= 0: _solver set to 4 during a run) */
         s->stiff = s->stiff_hits = s->calm_hits = s->warm_hits = s->cool_hits = s->trial = 0;
         s->trial_wait = AUTO_TRIAL_WAIT;
         s->auto_method = BG_ODE_DOP853;
