@@ -305,6 +305,7 @@ def robot_inputs(path: str, names: list[str], case: str, stop: float):
 
 #: (label, start values) of the Co-Simulation runs
 SETTINGS = {
+    "default": ("CS, the FMU's defaults (no start values)", {}),
     "dopri5": ("CS dopri5, default tol", {"_solver": 0}),
     "dop853": ("CS DOP853, default tol", {"_solver": 2}),
     "dop853-1e-6": ("CS DOP853, rtol 1e-6", {"_solver": 2, "_rtol": 1e-6}),
