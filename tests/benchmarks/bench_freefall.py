@@ -138,7 +138,7 @@ def main() -> None:
         X = sol.sol(tt)
         wmax = []
         for g in groups:
-            idx = [i for i in vel if group_of(names[i]) == g and not names[i].endswith("Iw.p")]
+            idx = [i for i in vel if group_of(names[i]) == g and not names[i].endswith("Iw.p")]  # wheels: below
             wmax.append(np.max(np.abs(X[idx])) if idx else float("nan"))
         print(f"{a:.2f}-{b:.2f} | {sel.sum()} | {np.median(hs[sel]) if sel.any() else float('nan'):.3g} | "
               f"{np.min(hs[sel]) if sel.any() else float('nan'):.3g} | "
@@ -150,6 +150,20 @@ def main() -> None:
     order = sorted(vel, key=lambda i: -np.max(np.abs(X[i])))[:8]
     print("\nfastest joint rates (max |v| over the run): "
           + ", ".join(f"{names[i]} {np.max(np.abs(X[i])):.3g}" for i in order))
+    fq = [i for i, n in enumerate(names) if group_of(n) == "fingers" and n.endswith(".q")]
+    print(f"finger joint angles at t = {args.stop:g}: max |q| {np.max(np.abs(sol.y[fq, -1])):.4g} rad "
+          f"({np.max(np.abs(sol.y[fq, -1])) / 2 / np.pi:.1f} turns); thesis Table 2.4 range: -90..120 deg")
+    # step size against the fastest finger rate: the rotation per step
+    fv = [i for i in vel if group_of(names[i]) == "fingers"]
+    wf = np.max(np.abs(sol.y[fv, :-1]), axis=0)
+    late = ts[:-1] >= 1.75
+    for lab, sel in (("t < 1.25 s", ts[:-1] < 1.25), ("t >= 1.75 s", late)):
+        if sel.any():
+            print(f"h * max|finger rate| over accepted steps, {lab}: median {np.median(hs[sel] * wf[sel]):.3g} rad, "
+                  f"90th percentile {np.percentile(hs[sel] * wf[sel], 90):.3g} rad ({sel.sum()} steps)")
+    arm = sorted([i for i in vel if "arm" in group_of(names[i])], key=lambda i: -np.max(np.abs(X[i])))[:4]
+    print("fastest arm joints (ub.body.joint[3..9] right, [10..16] left): "
+          + ", ".join(f"{names[i]} {np.max(np.abs(X[i])):.3g}" for i in arm))
     # dominance overall
     dom = {}
     for r in trials:
@@ -177,6 +191,7 @@ def main() -> None:
     print("\nenergy along the DOP853 run (reference total_energy; finger KE = 1/2 zf^T M_ff zf with the "
           "other rates set to 0):")
     E0 = None
+    wh = [i for i, n in enumerate(rm.velocity_names) if "omega" in n or "wheel" in n]
     for t in np.linspace(0, args.stop, 11):
         q, z = rm.read(rm._y(sol.sol(t)))
         E = ref.total_energy(q, z)
@@ -185,7 +200,8 @@ def main() -> None:
         kf = ref.total_energy(q, zf) - ref.total_energy(q, 0 * z)
         kin = E - ref.total_energy(q, 0 * z)
         print(f"  t = {t:.2f}: E - E0 = {E - E0:.3e} J, kinetic {kin:.4g} J, finger-only kinetic {kf:.4g} J, "
-              f"max |finger rate| {np.max(np.abs(z[fing])):.4g} rad/s")
+              f"max |finger rate| {np.max(np.abs(z[fing])):.4g} rad/s, wheel rates "
+              + " ".join(f"{z[i]:.3g}" for i in wh) + " rad/s")
     q, z = rm.read(rm._y(sol.y[:, kw]))
     a_c = rm.zeta_dot(q, z, np.zeros(len(ref.input_names)))
     a_r = np.asarray(ref.forward_dynamics(q, z, np.zeros(len(ref.input_names))), dtype=float)
