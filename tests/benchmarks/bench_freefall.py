@@ -77,6 +77,8 @@ def main() -> None:
     ap.add_argument("--rtol", type=float, default=1e-8)
     ap.add_argument("--atol", type=float, default=1e-10)
     ap.add_argument("--windows", type=int, default=10)
+    ap.add_argument("--finger-damping", type=float, default=0.0,
+                    help="experiment: finger joint torques tau = -c w through the inputs [N*m*s/rad] (0: none)")
     args = ap.parse_args()
 
     from scipy.integrate import DOP853, solve_ivp
@@ -97,8 +99,20 @@ def main() -> None:
     x0 = np.asarray(system.initial_state(None, None), dtype=float)
     nev = [0]
 
+    # experiment only (the model is unchanged): viscous finger joints through the torque inputs
+    damp = []
+    if args.finger_damping:
+        for h in ("rh", "lh"):
+            for k, c in enumerate("timr", start=1):
+                for i in range(1, 5):
+                    damp.append((system.input_names.index(f"tau_{h}_{c}{i}"),
+                                 names.index(f"mh.{h}.finger[{k}].chain.joint[{i}].joint.v")))
+        print(f"experiment: finger joint damping c = {args.finger_damping:g} N*m*s/rad on {len(damp)} inputs")
+
     def f(t, x):
         nev[0] += 1
+        for iu, ix in damp:
+            u[iu] = -args.finger_damping * x[ix]
         return np.asarray(model.derivatives(t, x, u, p), dtype=float)
 
     trials = []  # (t, h, norm, argmax state, share of the top state in sum err5^2)
