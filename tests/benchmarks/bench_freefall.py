@@ -11,10 +11,16 @@ dominates the estimate and the step size are known at every step.  Printed:
 
 * accepted / rejected steps, evaluations, the step size per time window and
   the states that dominate the error estimate (counted over all trial steps);
-* max |w| per joint group (wheels, waist, arms, fingers, head) per window;
+* max |w| per joint group (waist, arms, fingers, head) per window (the wheel
+  column is nan: the wheel states are momenta; the wheel rates are printed
+  with the energy, from the reference's omega_r, omega_l);
 * the eigenvalues of the finite-difference Jacobian of the derivatives at rest
   and at the time of the smallest accepted step: the largest |Im|, the most
   negative Re, and the joints of the fastest mode.
+* the total energy (independent Lagrange reference) at 11 times, the finger
+  part of the kinetic energy, and the C accelerations against the reference's
+  at the fastest state;
+* ``--finger-damping C``: an experiment, tau = -C w on the finger torque inputs.
 """
 from __future__ import annotations
 
