@@ -53,16 +53,10 @@ def _private_cache(tmp_path_factory, monkeypatch):
 # the solvers through ctypes
 # ---------------------------------------------------------------------------
 
-class Ode(ctypes.Structure):  # bg_ode of fmu/runtime/bg_solvers.h
-    _fields_ = [("n", ctypes.c_int), ("rtol", ctypes.c_double), ("atol", ctypes.c_double),
-                ("max_step", ctypes.c_double), ("h", ctypes.c_double), ("max_steps", ctypes.c_long),
-                ("n_accepted", ctypes.c_long), ("n_rejected", ctypes.c_long), ("n_rhs", ctypes.c_long),
-                ("n_jac", ctypes.c_long), ("model_status", ctypes.c_int), ("t_fail", ctypes.c_double),
-                ("f0", ctypes.POINTER(ctypes.c_double)), ("f0_valid", ctypes.c_int),
-                ("work", ctypes.POINTER(ctypes.c_double)), ("iwork", ctypes.POINTER(ctypes.c_int)),
-                ("overshoot", ctypes.c_int), ("t_end", ctypes.c_double), ("cont_valid", ctypes.c_int),
-                ("dense_valid", ctypes.c_int), ("t_a", ctypes.c_double), ("t_prev", ctypes.c_double),
-                ("h_a", ctypes.c_double)]
+# the whole bg_ode of fmu/runtime/bg_solvers.h, field by field: a copy of only its first fields
+# (as here before the stiffness-detection fields were added) let the solvers read and write past
+# the end of the ctypes structure
+from test_fmu_solvers import Ode  # noqa: E402
 
 
 RHS = ctypes.CFUNCTYPE(ctypes.c_int, ctypes.c_void_p, ctypes.c_double,
