@@ -959,6 +959,18 @@ static int bdf_kinematic(int n, const double *J, double *sig, double *a, double 
 /* W = the Newton matrix I - c J, reduced by the kinematic rows when nk > 0:
  * on the remaining rows m, columns j: delta_mj - c J_mj - c^2 sum_{i kin,
  * sigma_i = j} J_mi a_i (n - nk square, row-major) */
+/* What the next call needs of the Newton matrix: its coefficient, whether its LU and the
+ * Jacobian are valid, the convergence rate, the kinematic rows, and the tag of the history. */
+static void bdf_keep(double *q, double c_lu, int lu_ok, int jac_ok, double crate, int nk, double tag)
+{
+    q[BQ_CLU] = c_lu;
+    q[BQ_LU] = lu_ok;
+    q[BQ_JAC] = jac_ok;
+    q[BQ_CRATE] = crate;
+    q[BQ_NK] = nk;
+    q[BQ_TAG] = tag;
+}
+
 static void bdf_build(int n, int nk, double c, const double *J, const double *sig,
                       const double *a, const double *pos, double *W)
 {
@@ -1359,12 +1371,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
                         memcpy(x, D[0], (size_t)n * sizeof(double));
                         s->t_switch = t;
                         s->h = 0.0;
-                        q[BQ_CLU] = c_lu;
-                        q[BQ_LU] = lu_ok;
-                        q[BQ_JAC] = jac_ok;
-                        q[BQ_CRATE] = crate;
-                        q[BQ_NK] = nk;
-                        q[BQ_TAG] = BDF_TAG_J;
+                        bdf_keep(q, c_lu, lu_ok, jac_ok, crate, nk, BDF_TAG_J);
                         return BG_ODE_SWITCH;
                     }
                 }
@@ -1388,12 +1395,7 @@ int bg_ode_bdf(bg_ode *s, bg_ode_rhs f, bg_ode_jac jac, void *ctx,
             q[BQ_ORDER] = k;
             q[BQ_NEQUAL] = n_equal;
             q[BQ_H] = h;
-            q[BQ_CLU] = c_lu;
-            q[BQ_LU] = lu_ok;
-            q[BQ_JAC] = jac_ok;
-            q[BQ_CRATE] = crate;
-            q[BQ_NK] = nk;
-            q[BQ_TAG] = BDF_TAG;
+            bdf_keep(q, c_lu, lu_ok, jac_ok, crate, nk, BDF_TAG);
             s->cont_valid = 1;
             return BG_ODE_OK;
         }
